@@ -1,0 +1,30 @@
+# Two-command setup: `make demo` and `make test`. Both build .venv/ on first use.
+VENV := .venv
+STAMP := $(VENV)/.cellsight-installed
+DEMO_DIR := demo_out
+
+.PHONY: demo test install train-env lint bench clean
+
+$(STAMP): pyproject.toml scripts/setup.sh
+	bash scripts/setup.sh
+	@touch $(STAMP)
+
+install: $(STAMP)
+
+train-env: $(STAMP)
+	bash scripts/setup.sh --train
+
+demo: $(STAMP)
+	bash scripts/demo.sh $(DEMO_DIR)
+
+test: $(STAMP)
+	$(VENV)/bin/python -m pytest -q
+
+lint: $(STAMP)
+	$(VENV)/bin/ruff check src tests
+
+bench: $(STAMP)
+	$(VENV)/bin/cellsight bench sim --out bench_out/sim
+
+clean:
+	rm -rf $(DEMO_DIR) bench_out

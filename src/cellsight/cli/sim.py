@@ -1,0 +1,80 @@
+"""``cellsight sim ...``: render simulated scenes with ground truth."""
+
+from __future__ import annotations
+
+import os
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from multiprocessing import get_context
+from pathlib import Path
+
+import typer
+
+from cellsight.cli.common import progress, say
+from cellsight.core.errors import UsageError
+
+app = typer.Typer(help="Render simulated RGB-D scenes with ground truth.", no_args_is_help=True)
+
+
+def parse_range(text: str, name: str, lo: int = 0, hi: int | None = None) -> tuple[int, int]:
+    """'10:50' -> (10, 50); '7' -> (7, 7). Raises UsageError on anything else."""
+    try:
+        parts = [int(p) for p in text.split(":")]
+    except ValueError:
+        raise UsageError(f"--{name} must be N or MIN:MAX (integers), got {text!r}") from None
+    if len(parts) == 1:
+        parts *= 2
+    if len(parts) != 2 or parts[0] > parts[1] or parts[0] < lo or (hi is not None and parts[1] > hi):
+        bound = f"{lo}..{hi}" if hi is not None else f">= {lo}"
+        raise UsageError(f"--{name} must be N or MIN:MAX with MIN <= MAX within {bound}, got {text!r}")
+    return parts[0], parts[1]
+
+
+def _one_scan(args: tuple) -> str:
+    from cellsight.sim.scenes.tuberack import write_tuberack_scan
+
+    out, seed, i, config, rack, local = args
+    return str(write_tuberack_scan(out, seed, i, config, rack, local))
+
+
+@app.command("tuberack")
+def tuberack(
+    n: int = typer.Option(1, "--n", min=1, help="Number of scenes."),
+    seed: int = typer.Option(0, "--seed", help="Run seed; scene i is seeded from (seed, i)."),
+    out: Path = typer.Option(..., "--out", help="Output folder; scene i goes to OUT/scene_{i:05d}/."),
+    tubes: str = typer.Option("10:50", "--tubes", help="Tubes per rack, N or MIN:MAX."),
+    types: str = typer.Option("1:4", "--types", help="Tube types per rack, N or MIN:MAX."),
+    type_names: str | None = typer.Option(None, "--type-names", help="Comma-separated catalogue names to draw from."),
+    local_views: bool = typer.Option(False, "--local-views", help="Also render a local view above each tube."),
+    sensor: str = typer.Option("d405", "--sensor", help="Depth sensor model: d405, ideal, nerian, fm811."),
+    rack_yaml: Path | None = typer.Option(None, "--rack", help="rack.yaml (default: the standard 5x10 rack)."),
+    workers: int = typer.Option(1, "--workers", min=1, help="Parallel worker processes."),
+    start: int = typer.Option(0, "--start", min=0, help="Index of the first scene (to split runs across machines)."),
+) -> None:
+    """Tube-rack scans: global view, optional local views, rack.yaml and gt.json per scene."""
+    from cellsight.core.rack import RackModel
+    from cellsight.sim.scenes.tube_types import get_types
+    from cellsight.sim.scenes.tuberack import TubeRackConfig
+    from cellsight.sim.sensors import get_sensor
+
+    rack = RackModel.from_yaml(rack_yaml) if rack_yaml else RackModel.standard()
+    names = tuple(s.strip() for s in type_names.split(",") if s.strip()) if type_names else None
+    get_types(list(names) if names else None)
+    get_sensor(sensor)
+    cfg = TubeRackConfig(
+        tubes=parse_range(tubes, "tubes", 0, rack.rows * rack.cols), types=parse_range(types, "types", 1),
+        type_names=names, sensor=sensor,
+    )
+    if names and cfg.types[0] > len(names):
+        raise UsageError(f"--types asks for at least {cfg.types[0]} types but --type-names lists {len(names)}")
+    out.mkdir(parents=True, exist_ok=True)
+    jobs = [(out / f"scene_{i:05d}", seed, i, cfg, rack, local_views) for i in range(start, start + n)]
+    if workers == 1 or n == 1:
+        for _ in progress((_one_scan(j) for j in jobs), n, "rendering tube racks"):
+            pass
+    else:
+        # 'spawn': Open3D's thread pool does not survive fork safely.
+        with ProcessPoolExecutor(min(workers, os.cpu_count() or 1, n), mp_context=get_context("spawn")) as ex:
+            futures = [ex.submit(_one_scan, j) for j in jobs]
+            for f in progress(as_completed(futures), n, "rendering tube racks"):
+                f.result()
+    say(f"wrote {n} tube-rack scan(s) to {out} (sensor {sensor}{', with local views' if local_views else ''})")

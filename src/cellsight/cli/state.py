@@ -1,0 +1,4 @@
+"""Global CLI flags shared by the command modules."""
+
+VERBOSE = False
+QUIET = False

@@ -1,0 +1,147 @@
+"""Camera geometry on NumPy arrays: back-projection, projection, planes and PCA boxes.
+
+Conventions: OpenCV camera frame (x right, y down, z forward), pixel (u, v) centres at integer coordinates,
+depth is z-depth in metres (float32, NaN = no measurement).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from cellsight.core.camera import CameraIntrinsics
+from cellsight.core.errors import InputError, NoDataError
+
+
+def _pixel_rays(K: CameraIntrinsics) -> tuple[np.ndarray, np.ndarray]:
+    u = (np.arange(K.width, dtype=np.float32) - np.float32(K.cx)) / np.float32(K.fx)
+    v = (np.arange(K.height, dtype=np.float32) - np.float32(K.cy)) / np.float32(K.fy)
+    return u, v
+
+
+def backproject_depth(depth_m: np.ndarray, K: CameraIntrinsics) -> np.ndarray:
+    """XYZ map (H, W, 3) float32 in the camera frame; NaN where depth is NaN or <= 0."""
+    if depth_m.shape != K.shape:
+        raise InputError(f"depth is {depth_m.shape[1]}x{depth_m.shape[0]} but the camera is {K.width}x{K.height}")
+    z = np.where(depth_m > 0, depth_m, np.nan).astype(np.float32)
+    u, v = _pixel_rays(K)
+    return np.stack([z * u[None, :], z * v[:, None], z], axis=-1)
+
+
+def depth_to_points(depth_m: np.ndarray, K: CameraIntrinsics, mask: np.ndarray | None = None) -> np.ndarray:
+    """Valid pixels (optionally within ``mask``) as (N, 3) float32 points in the camera frame."""
+    xyz = backproject_depth(depth_m, K)
+    valid = np.isfinite(xyz[..., 2])
+    if mask is not None:
+        valid &= mask.astype(bool)
+    return xyz[valid]
+
+
+def project_points(points: np.ndarray, K: CameraIntrinsics) -> tuple[np.ndarray, np.ndarray]:
+    """Project (N, 3) camera-frame points: returns uv (N, 2) float64 pixels and z (N,); z <= 0 gives NaN uv."""
+    P = np.asarray(points, dtype=float).reshape(-1, 3)
+    z = P[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        uv = np.stack([K.fx * P[:, 0] / z + K.cx, K.fy * P[:, 1] / z + K.cy], axis=1)
+    uv[z <= 0] = np.nan
+    return uv, z
+
+
+def transform_points(T_a_b: np.ndarray, points_b: np.ndarray) -> np.ndarray:
+    """Map (N, 3) points from frame b to frame a."""
+    P = np.asarray(points_b, dtype=float)
+    return P @ T_a_b[:3, :3].T + T_a_b[:3, 3]
+
+
+@dataclass(frozen=True)
+class Plane:
+    """Plane n . p + d = 0 with unit normal ``normal``; ``inliers`` indexes the points that support it."""
+
+    normal: np.ndarray
+    d: float
+    inliers: np.ndarray
+    rms: float
+
+    def distance(self, points: np.ndarray) -> np.ndarray:
+        """Signed distance (N,) of points to the plane, positive on the normal's side."""
+        return np.asarray(points, dtype=float) @ self.normal + self.d
+
+
+def fit_plane(
+    points: np.ndarray, threshold: float = 0.002, iterations: int = 500, seed: int = 0, refine: bool = True
+) -> Plane:
+    """RANSAC plane through (N, 3) points (Open3D ``segment_plane``), refined by least squares on its inliers.
+
+    ``threshold`` is the inlier distance in the points' units. The normal is oriented toward the origin (the camera)
+    so that heights above the plane are positive for a camera-frame cloud.
+    """
+    import open3d as o3d
+
+    P = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    P = P[np.all(np.isfinite(P), axis=1)]
+    if len(P) < 3:
+        raise NoDataError(f"plane fit needs at least 3 finite points, got {len(P)}")
+    o3d.utility.random.seed(seed)
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P))
+    model, idx = pcd.segment_plane(threshold, 3, iterations)
+    n, d = np.asarray(model[:3], dtype=float), float(model[3])
+    idx = np.asarray(idx, dtype=np.int64)
+    if refine and len(idx) >= 3:
+        Q = P[idx]
+        c = Q.mean(axis=0)
+        _, _, Vt = np.linalg.svd(Q - c, full_matrices=False)
+        n = Vt[2]
+        d = -float(n @ c)
+        idx = np.flatnonzero(np.abs(P @ n + d) <= threshold)
+    norm = np.linalg.norm(n)
+    n, d = n / norm, d / norm
+    if d < 0:  # origin on the positive side
+        n, d = -n, -d
+    rms = float(np.sqrt(np.mean((P[idx] @ n + d) ** 2))) if len(idx) else float("nan")
+    return Plane(n, d, idx, rms)
+
+
+@dataclass(frozen=True)
+class OrientedBox:
+    """PCA box of a 2-D pixel set: centre (u, v), ``length`` >= ``width`` in pixels along the major/minor axes,
+    ``angle_deg`` of the major axis from the +u axis (image right), in (-90, 90], positive toward +v (down)."""
+
+    center: np.ndarray
+    length: float
+    width: float
+    angle_deg: float
+    axis: np.ndarray
+
+    @property
+    def corners(self) -> np.ndarray:
+        """(4, 2) corners in pixels, counter-clockwise in the image starting at -major -minor."""
+        a = self.axis
+        b = np.array([-a[1], a[0]])
+        hl, hw = self.length / 2, self.width / 2
+        return np.array([self.center + sa * hl * a + sb * hw * b for sa, sb in ((-1, -1), (1, -1), (1, 1), (-1, 1))])
+
+
+def pca_oriented_box(mask: np.ndarray) -> OrientedBox:
+    """Oriented box of a boolean mask from the covariance of its pixel coordinates.
+
+    The extent along each principal axis is the full span of the pixels (plus one pixel, pixels being unit squares).
+    """
+    vs, us = np.nonzero(np.asarray(mask, dtype=bool))
+    if len(us) == 0:
+        raise NoDataError("PCA box of an empty mask")
+    pts = np.stack([us, vs], axis=1).astype(float)
+    c = pts.mean(axis=0)
+    if len(pts) < 2:
+        return OrientedBox(c, 1.0, 1.0, 0.0, np.array([1.0, 0.0]))
+    evals, evecs = np.linalg.eigh(np.cov((pts - c).T))
+    a = evecs[:, 1]
+    if a[0] < 0 or (a[0] == 0 and a[1] < 0):
+        a = -a
+    angle = float(np.degrees(np.arctan2(a[1], a[0])))
+    if angle <= -90:
+        angle += 180
+    b = np.array([-a[1], a[0]])
+    pa, pb = (pts - c) @ a, (pts - c) @ b
+    mid = c + a * (pa.max() + pa.min()) / 2 + b * (pb.max() + pb.min()) / 2
+    return OrientedBox(mid, float(np.ptp(pa) + 1), float(np.ptp(pb) + 1), angle, a)
