@@ -26,7 +26,7 @@ def bench_sim(frames: int = 20, runs: int = 3, sensor: str = "d405", seed: int =
     import os
 
     from cellsight.sim.capture import capture
-    from cellsight.sim.render import RenderConfig, Renderer
+    from cellsight.sim.render import Renderer
     from cellsight.sim.scenes.tuberack import TubeRackConfig, make_tuberack_scene
     from cellsight.sim.sensors import get_sensor
 

@@ -56,23 +56,10 @@ class RenderOutput:
     cos_incidence: np.ndarray
 
 
-def _matvec(v: np.ndarray, M: np.ndarray) -> np.ndarray:
-    """Rows of ``v`` (N, 3) mapped by the 3x3 ``M`` (``v @ M.T``) without BLAS: an (N, 3) x (3, 3) GEMM is slow
-    and thread-contended next to Open3D's thread pool, plain multiply-adds are not."""
-    out = v[:, :1] * M[:, 0]
-    out += v[:, 1:2] * M[:, 1]
-    out += v[:, 2:3] * M[:, 2]
-    return out
-
-
-def _dot3(v: np.ndarray, w: np.ndarray) -> np.ndarray:
-    return v[:, 0] * w[0] + v[:, 1] * w[1] + v[:, 2] * w[2]
-
-
 @lru_cache(maxsize=16)
 def _pixel_directions_cached(K: CameraIntrinsics) -> tuple[np.ndarray, np.ndarray]:
-    d = pixel_directions(K)
-    return d, (1.0 / np.linalg.norm(d, axis=1)).astype(np.float32)
+    d = np.ascontiguousarray(pixel_directions(K).T)  # (3, N)
+    return d, (1.0 / np.sqrt((d * d).sum(axis=0))).astype(np.float32)
 
 
 def pixel_directions(K: CameraIntrinsics) -> np.ndarray:
@@ -138,108 +125,127 @@ class Renderer:
             self._tex_inv_scale[i], self._tex_strength[i] = 1.0 / m.texture_scale_m, m.texture_strength
             self._tex_off[i] = np.random.default_rng([m.texture_seed, i]).uniform(0, textures.PERIOD, 2)
         self._textured = bool((self._tex_kind >= 0).any())
+        self._albedo_T = np.ascontiguousarray(self._albedo.T)
+        self._tex_a_T, self._tex_b_T = np.ascontiguousarray(self._tex_a.T), np.ascontiguousarray(self._tex_b.T)
 
-    def _cast(self, origins: np.ndarray, dirs: np.ndarray) -> dict[str, np.ndarray]:
-        rays = np.concatenate([origins, dirs], axis=1).astype(np.float32)
-        ans = self._rc.cast_rays(self._o3c.Tensor(rays))
-        return {k: ans[k].numpy() for k in ("t_hit", "primitive_ids", "primitive_uvs", "primitive_normals")}
+    def _rays(self, origins: np.ndarray, dirs: np.ndarray) -> object:
+        """Open3D ray tensor (M, 6) from SoA origins (3,) or (3, M) and directions (3, M)."""
+        rays = np.empty((dirs.shape[1], 6), np.float32)
+        rays[:, :3] = origins.T if origins.ndim == 2 else origins
+        rays[:, 3:] = dirs.T
+        return self._o3c.Tensor(rays)
 
     def _occluded(self, origins: np.ndarray, dirs: np.ndarray) -> np.ndarray:
-        rays = np.concatenate([origins, dirs], axis=1).astype(np.float32)
-        return self._rc.test_occlusions(self._o3c.Tensor(rays), tnear=0.0, tfar=1.0).numpy().astype(bool)
+        """Shadow rays: True where something lies between origin and origin + dir (dir length = distance)."""
+        return self._rc.test_occlusions(self._rays(origins, dirs), tnear=0.0, tfar=1.0).numpy().astype(bool)
 
     def render(self, view: View, config: RenderConfig = RenderConfig(), rng: np.random.Generator | None = None
                ) -> RenderOutput:
+        # Arrays are laid out (3, N) (structure of arrays): row-wise arithmetic on contiguous rows is several
+        # times faster than on (N, 3) columns.
         K, T = view.intrinsics, np.asarray(view.T_world_camera, float)
         H, W = K.height, K.width
         R = T[:3, :3].astype(np.float32)
         dirs_c, inv_len = _pixel_directions_cached(K)
-        dirs_w = _matvec(dirs_c, R)
+        dirs_w = R @ dirs_c
         origin = T[:3, 3].astype(np.float32)
-        hit = self._cast(np.broadcast_to(origin, dirs_w.shape), dirs_w)
-        t = hit["t_hit"]
+        ans = self._rc.cast_rays(self._rays(origin, dirs_w))
+        t = ans["t_hit"].numpy()
         ok = np.isfinite(t)
         depth = np.where(ok, t, np.nan).astype(np.float32).reshape(H, W)
         t0 = np.where(ok, t, 0.0).astype(np.float32)
-        prim = np.where(ok, hit["primitive_ids"], 0).astype(np.int64)
-        body = np.where(ok, self._tri_body[prim], self._nb)  # sentinel row = background
-        inst, cls = self._inst[body], self._cls[body]
+        prim = np.where(ok, ans["primitive_ids"].numpy(), 0).astype(np.int64)
+        body = np.where(ok, np.take(self._tri_body, prim), self._nb)  # sentinel row = background
+        inst, cls = np.take(self._inst, body), np.take(self._cls, body)
 
-        view_dir = dirs_w * inv_len[:, None]
-        geo_n = hit["primitive_normals"]
-        geo_n[np.einsum("ij,ij->i", geo_n, view_dir) > 0] *= -1
+        view_dir = dirs_w * inv_len
+        geo_n = np.ascontiguousarray(ans["primitive_normals"].numpy().T)
+        geo_n *= np.where(_dot(geo_n, view_dir) > 0, np.float32(-1), np.float32(1))
         n = geo_n.copy()
-        smooth = np.flatnonzero(ok & self._tri_smooth[prim])
+        smooth = np.flatnonzero(ok & np.take(self._tri_smooth, prim))
         if len(smooth):
             # Interpolated normals from the barycentric coordinates (Embree's: p = (1-u-v) v0 + u v1 + v v2).
-            uv = hit["primitive_uvs"][smooth]
+            uv = ans["primitive_uvs"].numpy()[smooth]
             bary = np.empty((len(smooth), 3), np.float32)
             bary[:, 1:] = uv
             bary[:, 0] = 1.0 - uv[:, 0] - uv[:, 1]
-            ns = np.einsum("ijk,ij->ik", self._tri_normals[prim[smooth]], bary)
-            ns /= np.maximum(np.linalg.norm(ns, axis=1, keepdims=True), 1e-12)
-            ns[np.einsum("ij,ij->i", ns, view_dir[smooth]) > 0] *= -1  # seen from behind (inside a hole wall)
-            n[smooth] = ns
-        cos_inc = np.abs(np.einsum("ij,ij->i", n, view_dir))
-        normals = _matvec(n, R.T)  # world -> camera frame
-        normals[~ok] = 0
-        p = origin + dirs_w * t0[:, None]
+            ns = np.einsum("ijk,ij->ki", self._tri_normals[prim[smooth]], bary)
+            ns *= 1.0 / np.maximum(np.sqrt(_dot(ns, ns)), 1e-12)
+            ns *= np.where(_dot(ns, view_dir[:, smooth]) > 0, np.float32(-1), np.float32(1))  # seen from behind
+            n[:, smooth] = ns
+        cos_inc = np.abs(_dot(n, view_dir))
+        normals = R.T @ n  # world -> camera frame
+        normals[:, ~ok] = 0
+        p = origin[:, None] + dirs_w * t0
 
-        albedo = self._albedo[body]
+        albedo = np.take(self._albedo_T, body, axis=1)
         if self._textured:
-            kind = self._tex_kind[body]
+            kind = np.take(self._tex_kind, body)
+            factor = np.ones(len(t), np.float32)
             for k_i, k_name in enumerate(KINDS):
                 sel = np.flatnonzero(kind == k_i)
                 if len(sel) == 0:
                     continue
                 b = body[sel]
-                ps = p[sel]
-                pa = np.einsum("ij,ij->i", ps, self._tex_a[b]) * self._tex_inv_scale[b] + self._tex_off[b, 0]
-                pb = np.einsum("ij,ij->i", ps, self._tex_b[b]) * self._tex_inv_scale[b] + self._tex_off[b, 1]
-                f = 1.0 + self._tex_strength[b] * (2.0 * textures.sample(k_name, pa, pb) - 1.0)
-                albedo[sel] *= f[:, None]
+                ps = p[:, sel]
+                inv_s = np.take(self._tex_inv_scale, b)
+                pa = _dot(ps, np.take(self._tex_a_T, b, axis=1)) * inv_s + np.take(self._tex_off[:, 0], b)
+                pb = _dot(ps, np.take(self._tex_b_T, b, axis=1)) * inv_s + np.take(self._tex_off[:, 1], b)
+                factor[sel] = 1.0 + np.take(self._tex_strength, b) * (2.0 * textures.sample(k_name, pa, pb) - 1.0)
+            albedo *= factor
             np.clip(albedo, 0.0, 1.0, out=albedo)
 
-        lin = albedo * np.asarray(self.scene.ambient, np.float32)
+        lin = albedo * np.asarray(self.scene.ambient, np.float32)[:, None]
         spec_total = np.zeros(len(t), np.float32)
-        spec_gain, shin, metal = self._spec[body], self._shin[body], self._metal[body]
+        spec_gain, shin = np.take(self._spec, body), np.take(self._shin, body)
+        metal = np.take(self._metal, body)
+        spec_color = np.where(metal, albedo, np.float32(1.0)) if metal.any() else None
         for light in self.scene.lights:
             col = np.asarray(light.color, np.float32) * np.float32(light.intensity)
             if light.kind == "point":
-                L = np.asarray(light.position, np.float32) - p
-                inv_d = 1.0 / np.maximum(np.linalg.norm(L, axis=1), 1e-6)
-                l = L * inv_d[:, None]
+                L = np.asarray(light.position, np.float32)[:, None] - p
+                inv_d = 1.0 / np.maximum(np.sqrt(_dot(L, L)), 1e-6)
+                l = L * inv_d
                 E = inv_d * inv_d
             else:
                 dvec = -np.asarray(light.direction, np.float32)
                 dvec /= np.linalg.norm(dvec)
-                l = np.broadcast_to(dvec, p.shape)
+                l = np.repeat(dvec[:, None], len(t), axis=1)
                 L = l * np.float32(100.0)
                 E = np.ones(len(t), np.float32)
-            ndl = np.einsum("ij,ij->i", n, l)
+            ndl = _dot(n, l)
             lit = (ndl > 0) & ok
             if config.shadows and lit.any():
-                li = np.flatnonzero(lit)
-                occ = self._occluded(p[li] + geo_n[li] * SHADOW_EPS, np.ascontiguousarray(L[li]))
-                lit[li[occ]] = False
-            E = np.where(lit, E, 0.0).astype(np.float32)
+                if lit.mean() > 0.6:  # cheaper to cast every pixel's shadow ray than to gather the lit ones
+                    lit &= ~self._occluded(p + geo_n * np.float32(SHADOW_EPS), L)
+                else:
+                    li = np.flatnonzero(lit)
+                    occ = self._occluded(p[:, li] + geo_n[:, li] * np.float32(SHADOW_EPS), L[:, li])
+                    lit[li[occ]] = False
+            E = np.where(lit, E, np.float32(0.0))
             h = l - view_dir
-            h *= (1.0 / np.maximum(np.linalg.norm(h, axis=1), 1e-12))[:, None]
-            ndh = np.clip(np.einsum("ij,ij->i", n, h), 0.0, 1.0)
-            s = spec_gain * ndh**shin * E
+            h *= 1.0 / np.maximum(np.sqrt(_dot(h, h)), 1e-12)
+            ndh = np.clip(_dot(n, h), 0.0, 1.0)
+            s = spec_gain * np.power(ndh, shin) * E
             spec_total += s * float(col.mean())
-            diffuse = (np.maximum(ndl, 0) * E)[:, None]
-            lin += (albedo * diffuse + np.where(metal[:, None], albedo, 1.0) * s[:, None]) * col
-        lin[~ok] = np.asarray(self.scene.background, np.float32)
+            diffuse = np.maximum(ndl, 0) * E
+            shade = albedo * diffuse + (s if spec_color is None else spec_color * s)
+            lin += shade * col[:, None]
+        lin[:, ~ok] = np.asarray(self.scene.background, np.float32)[:, None]
         w = np.array([0.2126, 0.7152, 0.0722], np.float32)
-        albedo_lum = _dot3(albedo, w)
+        albedo_lum = w @ albedo
         albedo_lum[~ok] = 0
-        lum = _dot3(lin, w).reshape(H, W)
-        rgb = camera_model(lin.reshape(H, W, 3), config, rng) if config.rgb else None
+        lum = (w @ lin).reshape(H, W)
+        rgb = camera_model(np.ascontiguousarray(lin.T).reshape(H, W, 3), config, rng) if config.rgb else None
         return RenderOutput(
-            depth, normals.reshape(H, W, 3), inst.reshape(H, W), cls.reshape(H, W), rgb,
+            depth, np.ascontiguousarray(normals.T).reshape(H, W, 3), inst.reshape(H, W), cls.reshape(H, W), rgb,
             albedo_lum.reshape(H, W), spec_total.reshape(H, W), lum, np.where(ok, cos_inc, 0).reshape(H, W),
         )
+
+
+def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Column-wise dot product of two (3, N) arrays."""
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
 
 
 def camera_model(linear: np.ndarray, config: RenderConfig, rng: np.random.Generator | None) -> np.ndarray:
@@ -257,8 +263,11 @@ def camera_model(linear: np.ndarray, config: RenderConfig, rng: np.random.Genera
     if config.blur_sigma_px > 0:
         img = cv2.GaussianBlur(img, (0, 0), config.blur_sigma_px)
     if config.read_noise > 0 or config.shot_noise > 0:
-        var = config.read_noise**2 + config.shot_noise * np.clip(img, 0, None)
-        img = img + rng.standard_normal(img.shape, dtype=np.float32) * np.sqrt(var)
+        sigma = np.sqrt(np.float32(config.read_noise**2) + np.float32(config.shot_noise) * np.maximum(img, 0))
+        noise = np.empty(img.shape, np.float32)
+        cv2.setRNGSeed(int(rng.integers(1 << 31)))  # cv2.randn is ~5x faster than NumPy's normal here
+        cv2.randn(noise, 0.0, 1.0)
+        img = img + noise * sigma
     levels = _GAMMA_LEVELS - 1
     q = (np.clip(img, 0.0, 1.0) * levels + 0.5).astype(np.uint16)
     return _gamma_lut(config.gamma)[q]
