@@ -22,7 +22,7 @@ def sim(
     """Simulator speed: 640x480 global view of a full 5x10 rack (RGB + depth + labels)."""
     from cellsight.bench.sim import bench_sim
 
-    s = bench_sim(frames=5 if quick else frames, runs=runs, sensor=sensor)
+    s = bench_sim(frames=min(frames, 5) if quick else frames, runs=runs, sensor=sensor)
     write_json(s, out / "summary.json")
     say(f"sim bench on {s['machine']['cpu']} ({s['machine']['cores']} cores), {s['triangles']} triangles, "
         f"{s['resolution'][0]}x{s['resolution'][1]}, sensor {s['sensor']}:")

@@ -61,7 +61,8 @@ def tuberack(
     get_types(list(names) if names else None)
     get_sensor(sensor)
     cfg = TubeRackConfig(
-        tubes=parse_range(tubes, "tubes", 0, rack.rows * rack.cols), types=parse_range(types, "types", 1),
+        tubes=parse_range(tubes, "tubes", 0, rack.rows * rack.cols),
+        types=parse_range(types, "types", 1, len(names) if names else len(get_types(None))),
         type_names=names, sensor=sensor,
     )
     if names and cfg.types[0] > len(names):

@@ -35,6 +35,24 @@ class Mesh:
             np.concatenate([m.normals for m in meshes]),
         )
 
+    @classmethod
+    def from_file(cls, path: str, scale: float = 1.0) -> Mesh:
+        """Load a triangle mesh (PLY, OBJ, STL, OFF, GLB via Open3D); ``scale`` converts its units to metres
+        (e.g. 0.001 for CAD files in millimetres). Vertex normals are recomputed (smooth)."""
+        import os
+
+        import open3d as o3d
+
+        from cellsight.core.errors import InputError
+
+        if not os.path.isfile(path):
+            raise InputError(f"{path}: no such mesh file")
+        m = o3d.io.read_triangle_mesh(path)
+        if len(m.triangles) == 0:
+            raise InputError(f"{path}: no triangles could be read")
+        m.compute_vertex_normals()
+        return cls(np.asarray(m.vertices) * scale, np.asarray(m.triangles, np.int64), np.asarray(m.vertex_normals))
+
     @property
     def area(self) -> float:
         v = self.vertices[self.triangles]
@@ -146,7 +164,7 @@ def annulus(r_in: float, r_out: float, height: float, segments: int = 48) -> Mes
     tris = []
     for i in range(k):
         j = (i + 1) % k
-        tris += [[i, j, k + j], [i, k + j, k + i]]
+        tris += [[i, k + i, k + j], [i, k + j, j]]  # inner i, outer i, outer j: counter-clockwise from above
     top = Mesh(np.concatenate([top_in, top_out]), np.array(tris), np.tile([0.0, 0.0, 1.0], (2 * k, 1)))
     return Mesh.concat([_side(np.full(k, r_out), ang, 0, height), _side(np.full(k, r_in), ang, 0, height, True), top])
 

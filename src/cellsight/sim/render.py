@@ -83,8 +83,9 @@ class Renderer:
         self.scene = scene
         world = [b.mesh.transformed(np.asarray(b.T_world_body, float)) for b in scene.bodies]
         merged = Mesh.concat(world)
+        # One extra entry so that index 0 exists even for an empty scene (misses are masked anyway).
         self._tri_body = np.concatenate(
-            [np.full(len(m.triangles), i, np.int32) for i, m in enumerate(world)] or [np.zeros(0, np.int32)]
+            [np.full(len(m.triangles), i, np.int32) for i, m in enumerate(world)] + [np.array([len(world)], np.int32)]
         )
         self._tri_normals = merged.normals[merged.triangles].astype(np.float32)  # (F, 3, 3)
         self._rc = o3d.t.geometry.RaycastingScene(nthreads=0)

@@ -17,7 +17,7 @@ TEXTURES = (None, "grain", "brushed", "wood", "speckle")
 @dataclass(frozen=True)
 class Material:
     """Surface appearance. ``albedo`` linear RGB in [0, 1]; ``specular`` Blinn-Phong strength; ``roughness`` in
-    (0, 1] maps to a Phong exponent 2 / r^2 - 2; ``metallic`` tints highlights by the albedo.
+    (0, 1] maps to a Phong exponent 2 / r^2 - 1; ``metallic`` tints highlights by the albedo.
     ``texture`` modulates albedo by ``texture_strength`` at ``texture_scale_m`` along ``texture_axis``."""
 
     albedo: tuple[float, float, float] = (0.7, 0.7, 0.7)

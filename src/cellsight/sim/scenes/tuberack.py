@@ -15,6 +15,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from cellsight.core.camera import CameraIntrinsics
+from cellsight.core.errors import UsageError
 from cellsight.core.rack import RackModel
 from cellsight.core.transforms import invert, make_transform
 from cellsight.sim import primitives as prim
@@ -288,11 +289,16 @@ def make_tuberack_scene(seed: int, index: int, config: TubeRackConfig | None = N
     catalogue = get_types(list(config.type_names) if config.type_names else None)
     n_slots = rack.rows * rack.cols
     n_tubes = int(rng.integers(config.tubes[0], min(config.tubes[1], n_slots) + 1))
+    if config.types[0] > len(catalogue):
+        raise UsageError(f"asked for at least {config.types[0]} tube types but only {len(catalogue)} are available")
     n_types = int(rng.integers(config.types[0], min(config.types[1], len(catalogue)) + 1))
+    n_types = min(n_types, n_tubes)  # a rack with k tubes holds at most k types
     chosen = [catalogue[i] for i in sorted(rng.choice(len(catalogue), n_types, replace=False))]
     slot_idx = np.sort(rng.choice(n_slots, n_tubes, replace=False))
     slots = [(int(i // rack.cols), int(i % rack.cols)) for i in slot_idx]
-    types = [chosen[int(rng.integers(n_types))] for _ in slots]
+    # Every chosen type appears at least once; the remaining tubes draw their type at random.
+    type_idx = np.concatenate([np.arange(n_types), rng.integers(0, max(n_types, 1), n_tubes - n_types)])
+    types = [chosen[int(j)] for j in rng.permutation(type_idx)]
 
     dxy = rng.uniform(-config.rack_offset_mm, config.rack_offset_mm, 2) / 1000
     yaw = math.radians(rng.uniform(-config.rack_yaw_deg, config.rack_yaw_deg))
