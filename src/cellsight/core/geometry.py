@@ -69,12 +69,14 @@ class Plane:
 
 
 def fit_plane(
-    points: np.ndarray, threshold: float = 0.002, iterations: int = 500, seed: int = 0, refine: bool = True
+    points: np.ndarray, threshold: float = 0.002, iterations: int = 500, seed: int = 0, refine: bool = True,
+    max_points: int | None = 20000,
 ) -> Plane:
     """RANSAC plane through (N, 3) points (Open3D ``segment_plane``), refined by least squares on its inliers.
 
     ``threshold`` is the inlier distance in the points' units. The normal is oriented toward the origin (the camera)
-    so that heights above the plane are positive for a camera-frame cloud.
+    so that heights above the plane are positive for a camera-frame cloud. RANSAC runs on a seeded random subset of
+    at most ``max_points`` points; the refinement and the returned inliers use all of them.
     """
     import open3d as o3d
 
@@ -83,10 +85,13 @@ def fit_plane(
     if len(P) < 3:
         raise NoDataError(f"plane fit needs at least 3 finite points, got {len(P)}")
     o3d.utility.random.seed(seed)
-    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(P))
-    model, idx = pcd.segment_plane(threshold, 3, iterations)
+    sub = P
+    if max_points is not None and len(P) > max_points:
+        sub = P[np.random.default_rng(seed).choice(len(P), max_points, replace=False)]
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(sub))
+    model, _ = pcd.segment_plane(threshold, 3, iterations)
     n, d = np.asarray(model[:3], dtype=float), float(model[3])
-    idx = np.asarray(idx, dtype=np.int64)
+    idx = np.flatnonzero(np.abs(P @ n + d) <= threshold)
     if refine and len(idx) >= 3:
         Q = P[idx]
         c = Q.mean(axis=0)

@@ -1,0 +1,213 @@
+"""Slot occupancy from one depth frame, geometric method.
+
+All valid points are mapped into the rack frame (z = height above the table) with the localised pose. Above the top
+plate they form an orthographic height map; cap tops are its plateaus (pixels within a few mm of the local maximum).
+Caps are assigned to slots by an optimal assignment (Hungarian, SciPy) whose feasible pairs respect the tilt
+geometry: a cap at height h above the slot floor can sit at most (D - d_min)/2 + h·tan(t_max) from its slot axis,
+so a cap displaced toward a neighbour still belongs to its own slot. A slot without a cap but with tube evidence
+inside its well (a cap hidden by a taller neighbour) still counts as occupied, with lower confidence.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import cv2
+import numpy as np
+from scipy.optimize import linear_sum_assignment
+from scipy.spatial import cKDTree
+
+from cellsight.cells.tuberack.localize import LocalizeConfig, RackPose, localize_rack
+from cellsight.core.frame import RGBDFrame
+from cellsight.core.geometry import project_points, transform_points
+from cellsight.core.rack import RackModel
+from cellsight.core.transforms import invert
+
+
+@dataclass(frozen=True)
+class OccupancyConfig:
+    grid_mm: float = 0.5  # height-map cell
+    min_height_m: float = 0.004  # a point this far above the plate is tube evidence (3 sigma of D405 noise)
+    cap_plateau_m: float = 0.0025  # cap-top pixels lie within this of the local maximum
+    plateau_radius_mm: float = 4.0
+    min_cap_area_mm2: float = 12.0  # smallest visible cap-top patch kept as a cap
+    min_tube_diameter_mm: float = 12.0  # thinnest tube the rack is used with (sets the largest lean)
+    assign_margin_mm: float = 1.5
+    cap_margin_m: float = 0.0015  # a cap's points lie within its plateau's equivalent radius plus this
+    cap_skirt_m: float = 0.02  # ... and at most this far below its top (cap height + perspective on its side)
+    well_evidence_mm2: float = 20.0  # tube surface seen inside the well when the cap itself is hidden
+    empty_well_mm2: float = 40.0  # floor of an empty well seen at least this much -> confidently empty
+    localize: LocalizeConfig = field(default_factory=LocalizeConfig)
+
+
+@dataclass
+class SlotResult:
+    row: int
+    col: int
+    occupied: bool
+    confidence: float
+    cap_center_rack_m: np.ndarray | None = None
+    cap_center_camera_m: np.ndarray | None = None
+    cap_center_px: np.ndarray | None = None
+
+    def to_json(self) -> dict[str, Any]:
+        d: dict[str, Any] = {"row": self.row, "col": self.col, "occupied": self.occupied,
+                             "confidence": round(float(self.confidence), 4)}
+        if self.cap_center_px is not None:
+            d["cap_center_px"] = [round(float(x), 2) for x in self.cap_center_px]
+            d["cap_center_camera_m"] = [round(float(x), 5) for x in self.cap_center_camera_m]
+        return d
+
+
+@dataclass
+class OccupancyResult:
+    """``status`` "ok" | "no_rack" | "error"; ``occupancy`` (rows, cols) bool; ``slots`` row-major."""
+
+    status: str
+    rows: int
+    cols: int
+    occupancy: np.ndarray
+    slots: list[SlotResult]
+    pose: RackPose | None = None
+    method: str = "geometric"
+    message: str = ""
+    timing_ms: dict[str, float] = field(default_factory=dict)
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "status": self.status,
+            "message": self.message,
+            "method": self.method,
+            "rows": self.rows,
+            "cols": self.cols,
+            "occupancy": self.occupancy.astype(int).tolist(),
+            "slots": [s.to_json() for s in self.slots],
+            "rack_pose_camera": None if self.pose is None or self.pose.T_camera_rack is None
+            else np.round(self.pose.T_camera_rack, 6).tolist(),
+            "fit_quality": {} if self.pose is None else self.pose.quality,
+            "timing_ms": {k: round(v, 2) for k, v in self.timing_ms.items()},
+        }
+
+
+def max_cap_offset_m(rack: RackModel, height_above_floor_m: float, min_tube_diameter_mm: float) -> float:
+    """Largest horizontal distance of a point on a tube's axis at this height from its slot's axis."""
+    t = math.radians(rack.max_tilt_deg(min_tube_diameter_mm))
+    return (rack.slot_diameter_mm - min_tube_diameter_mm) / 2000 + max(height_above_floor_m, 0.0) * math.tan(t)
+
+
+def empty_result(rack: RackModel, status: str, message: str, pose: RackPose | None = None) -> OccupancyResult:
+    slots = [SlotResult(r, c, False, 0.0) for r in range(rack.rows) for c in range(rack.cols)]
+    return OccupancyResult(status, rack.rows, rack.cols, np.zeros(rack.shape, bool), slots, pose, message=message)
+
+
+def occupancy_geometric(frame: RGBDFrame, rack: RackModel, config: OccupancyConfig = OccupancyConfig(),
+                        pose: RackPose | None = None) -> OccupancyResult:
+    """Localise the rack (unless ``pose`` is given) and decide every slot from depth."""
+    t0 = time.perf_counter()
+    pose = pose or localize_rack(frame, rack, config.localize)
+    t1 = time.perf_counter()
+    if not pose.ok:
+        res = empty_result(rack, "no_rack", pose.message, pose)
+        res.timing_ms = {"localize": 1000 * (t1 - t0), "occupancy": 0.0}
+        return res
+    T_cr = pose.T_camera_rack
+    xyz = frame.xyz()
+    valid = np.isfinite(xyz[..., 2])
+    P = transform_points(invert(T_cr), xyz[valid])  # rack frame, z up from the table
+    top, floor = rack.top_height_mm / 1000, rack.base_height_mm / 1000
+    R_slot = rack.slot_diameter_mm / 2000
+    sx, sy = rack.size_mm[0] / 2000, rack.size_mm[1] / 2000
+    res_m = config.grid_mm / 1000
+    W, H = int(2 * sx / res_m) + 1, int(2 * sy / res_m) + 1
+    ix = ((P[:, 0] + sx) / res_m).astype(np.int64)
+    iy = ((P[:, 1] + sy) / res_m).astype(np.int64)
+    inside = (ix >= 0) & (ix < W) & (iy >= 0) & (iy < H)
+    above = inside & (P[:, 2] > top + config.min_height_m)
+    below = inside & (P[:, 2] < top - 0.006)
+
+    # Orthographic height map of everything above the plate (last write of the z-sorted points = maximum).
+    hmap = np.zeros((H, W), np.float32)
+    order = np.argsort(P[above, 2])
+    flat = (iy[above] * W + ix[above])[order]
+    hmap.ravel()[flat] = P[above, 2][order]
+    rpx = max(1, round(config.plateau_radius_mm / config.grid_mm))
+    disk = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * rpx + 1, 2 * rpx + 1))
+    hmax = cv2.dilate(hmap, disk)
+    plateau = ((hmap > 0) & (hmap >= hmax - config.cap_plateau_m)).astype(np.uint8)
+    plateau = cv2.morphologyEx(plateau, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
+    n, lab, stats, cents = cv2.connectedComponentsWithStats(plateau, connectivity=8)
+    cell_mm2 = config.grid_mm**2
+    caps = []
+    for k in range(1, n):
+        if stats[k, cv2.CC_STAT_AREA] * cell_mm2 < config.min_cap_area_mm2:
+            continue
+        sel = lab == k
+        hz = float(np.median(hmap[sel]))
+        cx, cy = cents[k][0] * res_m - sx, cents[k][1] * res_m - sy
+        caps.append((cx, cy, hz, stats[k, cv2.CC_STAT_AREA] * cell_mm2))
+
+    slot_xy = rack.slot_xy(*np.meshgrid(np.arange(rack.rows), np.arange(rack.cols), indexing="ij")).reshape(-1, 2)
+    n_slots = len(slot_xy)
+    assigned: dict[int, tuple[float, float, float, float]] = {}
+    if caps:
+        C = np.array(caps)
+        d = np.linalg.norm(C[:, None, :2] - slot_xy[None], axis=2)
+        reach = np.array([max_cap_offset_m(rack, h - floor, config.min_tube_diameter_mm) for h in C[:, 2]])
+        reach += config.assign_margin_mm / 1000
+        feasible = d <= reach[:, None]
+        cost = np.where(feasible, d, 1e3)
+        ri, ci = linear_sum_assignment(cost)
+        for i, j in zip(ri, ci):
+            if feasible[i, j]:
+                assigned[int(j)] = tuple(C[i])
+
+    # Evidence inside each well: tube surface above the plate near the axis, or the floor of an empty well.
+    def counts(mask: np.ndarray, radius: float) -> np.ndarray:
+        pts = P[mask, :2]
+        if len(pts) == 0:
+            return np.zeros(n_slots)
+        col = np.clip(np.rint((pts[:, 0] / (rack.pitch_mm[0] / 1000)) + (rack.cols - 1) / 2), 0, rack.cols - 1)
+        row = np.clip(np.rint((rack.rows - 1) / 2 - pts[:, 1] / (rack.pitch_mm[1] / 1000)), 0, rack.rows - 1)
+        j = (row * rack.cols + col).astype(np.int64)
+        near = np.linalg.norm(pts - slot_xy[j], axis=1) < radius
+        return np.bincount(j[near], minlength=n_slots).astype(float)
+
+    # Point density in mm^2: a pixel covers (z / f)^2 at its depth.
+    z_med = float(np.median(xyz[valid][:, 2]))
+    px_mm2 = (1000 * z_med / frame.intrinsics.fx) ** 2
+    # Tube evidence: surface above the plate within the well's circle that no assigned cap explains (a leaning
+    # neighbour's cap can overhang this slot; its points lie within that cap's radius and just below its top).
+    unexplained = above.copy()
+    if assigned:
+        A = np.array(list(assigned.values()))
+        r_eq = np.sqrt(A[:, 3] / math.pi) / 1000 + config.cap_margin_m
+        ai = np.flatnonzero(above)
+        dist, k = cKDTree(A[:, :2]).query(P[ai, :2])
+        unexplained[ai[(dist < r_eq[k]) & (P[ai, 2] > A[k, 2] - config.cap_skirt_m)]] = False
+    tube_ev = counts(unexplained, R_slot) * px_mm2
+    floor_ev = counts(below & (P[:, 2] < top - 0.02), R_slot - 0.001) * px_mm2
+
+    occ = np.zeros(n_slots, bool)
+    slots: list[SlotResult] = []
+    for j in range(n_slots):
+        r, c = divmod(j, rack.cols)
+        if j in assigned:
+            cx, cy, hz, area = assigned[j]
+            conf = 1.0 - 0.5 * math.exp(-area / 30.0)
+            p_rack = np.array([cx, cy, hz])
+            p_cam = transform_points(T_cr, p_rack[None])[0]
+            uv, _ = project_points(p_cam[None], frame.intrinsics)
+            slots.append(SlotResult(r, c, True, conf, p_rack, p_cam, uv[0]))
+            occ[j] = True
+        elif tube_ev[j] >= config.well_evidence_mm2 and floor_ev[j] < config.empty_well_mm2:
+            slots.append(SlotResult(r, c, True, 0.6))
+            occ[j] = True
+        else:
+            seen = floor_ev[j] / config.empty_well_mm2
+            slots.append(SlotResult(r, c, False, float(min(0.99, 0.5 + 0.5 * min(seen, 1.0)))))
+    t2 = time.perf_counter()
+    return OccupancyResult("ok", rack.rows, rack.cols, occ.reshape(rack.shape), slots, pose,
+                           timing_ms={"localize": 1000 * (t1 - t0), "occupancy": 1000 * (t2 - t1)})
