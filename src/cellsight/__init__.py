@@ -20,3 +20,11 @@ __all__ = [
     "load_frame",
     "save_frame",
 ]
+
+
+def __getattr__(name: str):  # lazy cell namespaces: cellsight.tuberack.estimate_occupancy(...)
+    if name == "tuberack":
+        from cellsight.cells import tuberack
+
+        return tuberack
+    raise AttributeError(f"module 'cellsight' has no attribute {name!r}")

@@ -30,3 +30,31 @@ def sim(
         say(f"  {name:18s} {m['ms_per_frame']:7.1f} ms/frame  {m['fps']:6.1f} fps  (runs {m['runs_ms']})")
     say(f"  scene build + BVH {s['scene_build_s']:.2f} s; target {s['target_fps']:.0f} fps (full); "
         f"summary in {out / 'summary.json'}")
+
+
+@app.command("tuberack-occupancy")
+def tuberack_occupancy(
+    out: Path = typer.Option(Path("bench_out/tuberack-occupancy"), "--out", help="Folder for summary.json."),
+    quick: bool = typer.Option(False, "--quick", help="2 scenes per condition instead of 10 (same code path)."),
+    n: int = typer.Option(10, "--n", min=1, help="Scenes per condition."),
+    sensor: str = typer.Option("d405", "--sensor", help="Sensor model."),
+    width: int = typer.Option(848, "--width", help="Image width (height 480)."),
+) -> None:
+    """Tube-rack paper Table I protocol: per-slot accuracy, exact match, cap error, latency; both methods."""
+    from cellsight.bench.tuberack_occupancy import run
+    from cellsight.cli.common import progress
+
+    s = run(2 if quick else n, sensor, (width, 480), progress=progress)
+    write_json(s, out / "summary.json")
+    for m, ms in s["methods"].items():
+        if not ms["available"]:
+            say(f"{m}: not available ({next(iter(ms['conditions'].values()))['status']})")
+            continue
+        say(f"{m}: slot accuracy {ms['slot_accuracy']:.4%}, exact match {ms['exact_match']:.1%}, cap error "
+            f"median {ms['cap_error_px_median']} px (p95 {ms['cap_error_px_p95']}), latency median "
+            f"{ms['latency_ms_median']} ms (p95 {ms['latency_ms_p95']})")
+        for name, r in ms["conditions"].items():
+            if "scenes" in r:
+                say(f"  {name:10s} acc {r['slot_accuracy']:.4f}  exact {r['exact_match']:.2f}  "
+                    f"cap {r['cap_error_px_median']} px  {r['latency_ms_median']} ms  ({r['scenes']} scenes)")
+    say(f"summary in {out / 'summary.json'}")

@@ -49,10 +49,11 @@ def _root(
 
 
 def _register() -> None:
-    from cellsight.cli import bench, info, sim
+    from cellsight.cli import bench, info, sim, tuberack
 
     info.register(app)
     app.add_typer(sim.app, name="sim")
+    app.add_typer(tuberack.app, name="tuberack")
     app.add_typer(bench.app, name="bench")
 
 

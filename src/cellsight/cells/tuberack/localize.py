@@ -33,6 +33,7 @@ class LocalizeConfig:
     grid_mm: float = 1.0  # raster cell in the plate plane (a D405 pixel spans ~0.7 mm at 0.27 m)
     min_ecc: float = 0.45  # below this correlation the template does not match: no rack
     min_slots_in_view: float = 0.6  # fraction of slot centres that must project inside the image
+    footprint_depth_m: float = 0.02  # points less than this below the plate belong to the rack's footprint
     min_plate_points: int = 300  # a black rack under passive stereo keeps only ~15 % of its plate pixels
 
 
@@ -88,7 +89,8 @@ def localize_rack(frame: RGBDFrame, rack: RackModel, config: LocalizeConfig = Lo
     else:
         plate_pts = pts[plane1.inliers]  # plane1 may be the plate itself (table out of view)
     try:
-        plate = fit_plane(plate_pts, config.plane_threshold_m, config.plane_iterations, max_points=config.plane_max_points)
+        plate = fit_plane(plate_pts, config.plane_threshold_m, config.plane_iterations,
+                          max_points=config.plane_max_points)
     except NoDataError as e:
         return RackPose("no_rack", str(e))
     n = plate.normal
@@ -121,8 +123,11 @@ def localize_rack(frame: RGBDFrame, rack: RackModel, config: LocalizeConfig = Lo
     obs = np.where(seen, obs, np.where(filled, blur_obs / np.maximum(blur_seen, 1e-6), 0)).astype(np.float32)
     seen = filled
 
-    # Initial pose: minimum-area rectangle of the plate cells, long side taken as the rack's x axis.
-    mask = (obs > 0.5).astype(np.uint8)
+    # Initial pose: minimum-area rectangle of the rack's footprint (plate, rim and tubes: everything not far below
+    # the plate, so neither the table nor the well floors), long side taken as the rack's x axis. Tubes are in the
+    # footprint at their true 3-D position, so tall tubes do not bite into it as they do into the plate.
+    foot = np.bincount(flat, weights=(h[inside] > -config.footprint_depth_m), minlength=W * H).reshape(H, W)
+    mask = (foot > 0).astype(np.uint8)
     mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, np.ones((9, 9), np.uint8))
     ncomp, lab, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
     if ncomp < 2:

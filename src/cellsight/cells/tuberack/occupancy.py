@@ -34,6 +34,8 @@ class OccupancyConfig:
     cap_plateau_m: float = 0.0025  # cap-top pixels lie within this of the local maximum
     plateau_radius_mm: float = 4.0
     min_cap_area_mm2: float = 12.0  # smallest visible cap-top patch kept as a cap
+    split_distance_mm: float = 12.0  # touching caps: distance-transform peaks at least this far apart
+    split_min_radius_mm: float = 3.0  # a peak must be this deep inside the plateau (caps are >= 14 mm wide)
     min_tube_diameter_mm: float = 12.0  # thinnest tube the rack is used with (sets the largest lean)
     assign_margin_mm: float = 1.5
     cap_margin_m: float = 0.0015  # a cap's points lie within its plateau's equivalent radius plus this
@@ -138,16 +140,8 @@ def occupancy_geometric(frame: RGBDFrame, rack: RackModel, config: OccupancyConf
     hmax = cv2.dilate(hmap, disk)
     plateau = ((hmap > 0) & (hmap >= hmax - config.cap_plateau_m)).astype(np.uint8)
     plateau = cv2.morphologyEx(plateau, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
-    n, lab, stats, cents = cv2.connectedComponentsWithStats(plateau, connectivity=8)
-    cell_mm2 = config.grid_mm**2
-    caps = []
-    for k in range(1, n):
-        if stats[k, cv2.CC_STAT_AREA] * cell_mm2 < config.min_cap_area_mm2:
-            continue
-        sel = lab == k
-        hz = float(np.median(hmap[sel]))
-        cx, cy = cents[k][0] * res_m - sx, cents[k][1] * res_m - sy
-        caps.append((cx, cy, hz, stats[k, cv2.CC_STAT_AREA] * cell_mm2))
+    caps = _split_plateaus(plateau, hmap, config)
+    caps = [((cx * res_m - sx), (cy * res_m - sy), hz, area) for cx, cy, hz, area in caps]
 
     slot_xy = rack.slot_xy(*np.meshgrid(np.arange(rack.rows), np.arange(rack.cols), indexing="ij")).reshape(-1, 2)
     n_slots = len(slot_xy)
@@ -211,3 +205,48 @@ def occupancy_geometric(frame: RGBDFrame, rack: RackModel, config: OccupancyConf
     t2 = time.perf_counter()
     return OccupancyResult("ok", rack.rows, rack.cols, occ.reshape(rack.shape), slots, pose,
                            timing_ms={"localize": 1000 * (t1 - t0), "occupancy": 1000 * (t2 - t1)})
+
+
+def _split_plateaus(plateau: np.ndarray, hmap: np.ndarray, config: OccupancyConfig
+                    ) -> list[tuple[float, float, float, float]]:
+    """Cap candidates (x_px, y_px, height_m, area_mm2) from the plateau mask. Touching caps of equal height merge
+    into one plateau; they are split at the peaks of its distance transform (one peak per cap disc, peaks at least
+    ``split_distance_mm`` apart), each pixel going to its nearest peak."""
+    g = config.grid_mm
+    cell_mm2 = g * g
+    n, lab = cv2.connectedComponents(plateau, connectivity=8)
+    dist = cv2.distanceTransform(plateau, cv2.DIST_L2, 5)
+    rk = max(1, round(config.split_distance_mm / 2 / g))
+    peaks = (dist >= cv2.dilate(dist, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * rk + 1, 2 * rk + 1))))
+    peaks &= dist >= config.split_min_radius_mm / g
+    ys, xs = np.nonzero(plateau)
+    labels = lab[ys, xs]
+    py, px = np.nonzero(peaks)
+    plab = lab[py, px]
+    out = []
+    for k in range(1, n):
+        in_k = labels == k
+        cy, cx = ys[in_k], xs[in_k]
+        pk = np.flatnonzero(plab == k)
+        if len(pk) <= 1:
+            groups = [np.ones(len(cx), bool)]
+        else:
+            # Merge peak pixels of one flat maximum, then give each plateau pixel to its nearest peak.
+            centres = np.stack([px[pk], py[pk]], 1).astype(float)
+            keep: list[np.ndarray] = []
+            for c in centres:
+                if all(np.hypot(*(c - q)) > 2 * rk for q in keep):
+                    keep.append(c)
+            if len(keep) == 1:
+                groups = [np.ones(len(cx), bool)]
+            else:
+                _, nearest = cKDTree(np.array(keep)).query(np.stack([cx, cy], 1))
+                groups = [nearest == i for i in range(len(keep))]
+        for gsel in groups:
+            h = hmap[cy[gsel], cx[gsel]]
+            real = h > 0  # closing may have added cells without a measurement
+            area = real.sum() * cell_mm2
+            if area < config.min_cap_area_mm2:
+                continue
+            out.append((float(cx[gsel][real].mean()), float(cy[gsel][real].mean()), float(np.median(h[real])), area))
+    return out

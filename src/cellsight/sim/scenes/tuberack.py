@@ -66,6 +66,8 @@ class TubeRackConfig:
     global_height_m: float = 0.32  # camera above the table for the global view
     local_height_m: float = 0.21  # in-hand camera above the table for local views
     lean_probability: float = 0.4  # share of tubes resting against the slot wall at maximum tilt
+    image_size: tuple[int, int] | None = None  # (width, height); None = the sensor's default. Same field of view.
+    rack_colors: tuple[str, ...] | None = None  # restrict the rack colours drawn (names of RACK_COLORS)
     render: RenderConfig = field(default_factory=lambda: RenderConfig(
         exposure_jitter=0.12, wb_jitter=0.03, blur_sigma_px=0.6, read_noise=0.004, shot_noise=0.0006))
 
@@ -311,7 +313,13 @@ def make_tuberack_scene(seed: int, index: int, config: TubeRackConfig | None = N
     scene.add(Body("table", prim.plane(1.5, 1.5), np.eye(4),
                    Material(**tspec, texture_axis=table_axis, texture_seed=int(rng.integers(1 << 30))),
                    CLASS_ID["table"], TABLE_ID))
-    rack_color_name = list(RACK_COLORS)[int(rng.integers(len(RACK_COLORS)))]
+    colors = list(RACK_COLORS)
+    rack_color_name = colors[int(rng.integers(len(colors)))]
+    if config.rack_colors:  # drawn after the default draw so the other random streams are unchanged
+        bad = [c for c in config.rack_colors if c not in RACK_COLORS]
+        if bad:
+            raise UsageError(f"unknown rack colour(s) {', '.join(bad)}; known: {', '.join(RACK_COLORS)}")
+        rack_color_name = config.rack_colors[int(_rng(seed, index, _SCENE, 1).integers(len(config.rack_colors)))]
     scene.bodies += _rack_bodies(rack, T_world_rack, RACK_COLORS[rack_color_name], int(rng.integers(1 << 30)))
 
     tubes: list[PlacedTube] = []
@@ -340,7 +348,11 @@ def make_tuberack_scene(seed: int, index: int, config: TubeRackConfig | None = N
     sensor = get_sensor(config.sensor)
     meta = {"rack_color": rack_color_name, "table_texture": tspec["texture"], "n_lights": len(scene.lights),
             "sensor": sensor.name, "types_present": sorted({t.name for t in types})}
-    return TubeRackScene(seed, index, rack, config, scene, T_world_rack, tubes, sensor.default_intrinsics(), meta)
+    K = sensor.default_intrinsics()
+    if config.image_size is not None:
+        w, h = config.image_size
+        K = CameraIntrinsics.from_fov(w, h, math.degrees(2 * math.atan2(K.width / 2, K.fx)))
+    return TubeRackScene(seed, index, rack, config, scene, T_world_rack, tubes, K, meta)
 
 
 def write_tuberack_scan(out_dir: str | Path, seed: int, index: int, config: TubeRackConfig | None = None,

@@ -1,0 +1,59 @@
+"""``cellsight tuberack ...``: the tube-rack cell."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+from cellsight.cli.common import say, write_json
+
+app = typer.Typer(help="Tube-rack cell: rack localisation and slot occupancy.", no_args_is_help=True)
+
+
+def find_rack_yaml(frame_dir: Path, rack: Path | None) -> Path | None:
+    """--rack if given, else rack.yaml in the frame folder or its scan folder (FRAME/.. or FRAME/../..)."""
+    if rack is not None:
+        return rack
+    for cand in (frame_dir / "rack.yaml", frame_dir.parent / "rack.yaml", frame_dir.parent.parent / "rack.yaml"):
+        if cand.is_file():
+            return cand
+    return None
+
+
+@app.command("occupancy")
+def occupancy(
+    frame_dir: Path = typer.Argument(..., help="Frame folder (or .npz) of a view from above the rack."),
+    rack: Path | None = typer.Option(None, "--rack", help="rack.yaml (default: the scan's, else the standard 5x10)."),
+    out: Path | None = typer.Option(None, "--out", help="Write the result JSON here."),
+    overlay: Path | None = typer.Option(None, "--overlay", help="Write a PNG with the fitted grid and occupancy."),
+    method: str = typer.Option("auto", "--method", help="geometric | learned | auto"),
+) -> None:
+    """Localise the rack and decide which slots hold a tube."""
+    import cv2
+
+    from cellsight.cells.tuberack import draw_occupancy, estimate_occupancy
+    from cellsight.core.errors import InputError
+    from cellsight.core.frame import load_frame
+    from cellsight.core.rack import RackModel
+
+    rack_path = find_rack_yaml(frame_dir, rack)
+    model = RackModel.from_yaml(rack_path) if rack_path else RackModel.standard()
+    frame = load_frame(frame_dir)
+    res = estimate_occupancy(frame, model, method)
+    data = res.to_json()
+    data["frame"] = str(frame_dir)
+    data["rack"] = model.name
+    write_json(data, out)
+    if overlay is not None:
+        overlay.parent.mkdir(parents=True, exist_ok=True)
+        if not cv2.imwrite(str(overlay), draw_occupancy(frame, model, res)):
+            raise InputError(f"{overlay}: could not write PNG")
+    if res.status != "ok":
+        say(f"{res.status}: {res.message}")
+        raise typer.Exit(0 if res.status == "no_rack" else 3)
+    q = res.pose.quality if res.pose else {}
+    say(f"rack {model.name} found (grid correlation {q.get('ecc')}, {res.timing_ms['localize']:.0f} ms + "
+        f"{res.timing_ms['occupancy']:.0f} ms): {int(res.occupancy.sum())}/{res.occupancy.size} slots occupied")
+    for r, row in enumerate(res.occupancy):
+        say(f"  row {r}  " + " ".join("#" if x else "." for x in row))
