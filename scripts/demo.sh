@@ -15,15 +15,22 @@ echo "== 3. One local view from the in-hand camera"
 LOCAL=$(ls -d "$SCAN"/local/* | head -n 1)
 $CS info "$LOCAL"
 echo
-echo "== 4. Ground truth"
-.venv/bin/python - "$SCAN/gt.json" <<'PY'
+echo "== 4. Tube-rack occupancy from the global view (geometric: plate RANSAC + grid fit + cap assignment)"
+$CS tuberack occupancy "$SCAN/global" --out "$OUT/occupancy.json" --overlay "$OUT/occupancy.png"
+echo
+echo "== 5. Estimated occupancy next to the simulator's ground truth"
+.venv/bin/python - "$SCAN/gt.json" "$OUT/occupancy.json" <<'PY'
 import json, sys
-gt = json.load(open(sys.argv[1]))
-occ = gt["occupancy"]
+gt, res = json.load(open(sys.argv[1])), json.load(open(sys.argv[2]))
+occ, est = gt["occupancy"], res["occupancy"]
 print(f"rack {gt['rack']}: {sum(map(sum, occ))} tubes of {len(gt['types_present'])} types: {', '.join(gt['types_present'])}")
-for r, row in enumerate(occ):
-    print("  row", r, " ".join("#" if x else "." for x in row))
-print(f"views: {len(gt['views'])} (global + local)")
+print("          estimated              ground truth")
+for r, (a, b) in enumerate(zip(est, occ)):
+    print(f"  row {r}   {' '.join('#' if x else '.' for x in a)}    {' '.join('#' if x else '.' for x in b)}")
+wrong = sum(x != y for a, b in zip(est, occ) for x, y in zip(a, b))
+print(f"slots wrong: {wrong} of {len(occ) * len(occ[0])}; localisation + occupancy "
+      f"{res['timing_ms']['localize'] + res['timing_ms']['occupancy']:.0f} ms")
 PY
 echo
-echo "Demo finished: open $SCAN/global/rgb.png, or run '.venv/bin/cellsight --help' for more."
+echo "Demo finished: look at $OUT/occupancy.png (fitted grid, green = occupied) and $SCAN/global/rgb.png;"
+echo "'.venv/bin/cellsight --help' lists every command."

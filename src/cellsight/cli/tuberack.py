@@ -31,6 +31,7 @@ def occupancy(
 ) -> None:
     """Localise the rack and decide which slots hold a tube."""
     import cv2
+    import open3d  # noqa: F401  (imported here so the reported timings are the algorithm's, not the import's)
 
     from cellsight.cells.tuberack import draw_occupancy, estimate_occupancy
     from cellsight.core.errors import InputError

@@ -31,6 +31,7 @@ from cellsight.core.transforms import invert
 class OccupancyConfig:
     grid_mm: float = 0.5  # height-map cell
     min_height_m: float = 0.004  # a point this far above the plate is tube evidence (3 sigma of D405 noise)
+    rim_band_mm: float = 3.0  # ignore this band along the rack's outer edge (its rim stands above the plate)
     cap_plateau_m: float = 0.0025  # cap-top pixels lie within this of the local maximum
     plateau_radius_mm: float = 4.0
     min_cap_area_mm2: float = 12.0  # smallest visible cap-top patch kept as a cap
@@ -127,7 +128,10 @@ def occupancy_geometric(frame: RGBDFrame, rack: RackModel, config: OccupancyConf
     ix = ((P[:, 0] + sx) / res_m).astype(np.int64)
     iy = ((P[:, 1] + sy) / res_m).astype(np.int64)
     inside = (ix >= 0) & (ix < W) & (iy >= 0) & (iy < H)
-    above = inside & (P[:, 2] > top + config.min_height_m)
+    # The rack's rim (up to size_mm[2], a few mm above the plate) runs along the outer edge: keep out of it.
+    band = config.rim_band_mm / 1000
+    in_grid = (np.abs(P[:, 0]) < sx - band) & (np.abs(P[:, 1]) < sy - band)
+    above = inside & in_grid & (P[:, 2] > top + config.min_height_m)
     below = inside & (P[:, 2] < top - 0.006)
 
     # Orthographic height map of everything above the plate (last write of the z-sorted points = maximum).
