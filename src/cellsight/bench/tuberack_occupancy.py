@@ -16,14 +16,14 @@ import numpy as np
 EVAL_SEED = 910_000  # disjoint from the demo (7), tests (< 10 000) and any training seed (< 900 000)
 
 
-def conditions(quick: bool) -> list[dict[str, Any]]:
+def conditions() -> list[dict[str, Any]]:
     out = []
     for label, types in (("single", (1, 1)), ("mixed", (2, 4))):
         for n in (10, 20, 30):
             out.append({"name": f"{label}-{n}", "tubes": (n, n), "types": types, "table1": True})
     out += [{"name": "empty", "tubes": (0, 0), "types": (1, 1), "table1": True},
             {"name": "full", "tubes": (50, 50), "types": (2, 4), "table1": True}]
-    out += [{"name": f"mixed-{n}", "tubes": (n, n), "types": (2, 4), "table1": False} for n in (40,)]
+    out += [{"name": "mixed-40", "tubes": (40, 40), "types": (2, 4), "table1": False}]  # with full: 10..50 sweep
     return out
 
 
@@ -39,7 +39,7 @@ def run(n_per_condition: int = 10, sensor: str = "d405", image_size: tuple[int, 
 
     rack = RackModel.standard()
     sens = get_sensor(sensor)
-    conds = conditions(False)
+    conds = conditions()
     jobs = [(ci, k) for ci in range(len(conds)) for k in range(n_per_condition)]
     per: dict[str, dict[str, list]] = {}
     iterator = progress(jobs, len(jobs), "tube-rack occupancy") if progress else jobs
@@ -48,7 +48,8 @@ def run(n_per_condition: int = 10, sensor: str = "d405", image_size: tuple[int, 
         cfg = TubeRackConfig(tubes=c["tubes"], types=c["types"], sensor=sensor, image_size=image_size)
         index = ci * 1000 + k
         trs = make_tuberack_scene(EVAL_SEED, index, cfg, rack)
-        cap = capture(Renderer(trs.scene), trs.global_view(), sens, cfg.render, np.random.default_rng([EVAL_SEED, index]))
+        rng = np.random.default_rng([EVAL_SEED, index])
+        cap = capture(Renderer(trs.scene), trs.global_view(), sens, cfg.render, rng)
         gt = trs.occupancy()
         vgt = trs.view_ground_truth(trs.global_view(), cap.instance_ids)["cap_center_px"]
         for m in methods:
