@@ -1,0 +1,137 @@
+"""``cellsight tuberack occupancy``: results, rack.yaml lookup, exit codes and one-line errors.
+
+(Named test_tuberack_cli.py: tests/ has no __init__.py files, so a second test_tuberack.py beside
+tests/sim/test_tuberack.py would not be collectable.)
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from cellsight.cli.main import main
+from cellsight.core.frame import save_frame
+from cellsight.sim.capture import capture
+from cellsight.sim.render import Renderer
+from cellsight.sim.scene import Scene
+from cellsight.sim.scenes.tuberack import make_tuberack_scene, write_tuberack_scan
+from cellsight.sim.sensors import get_sensor
+
+
+@pytest.fixture(scope="module")
+def scan(tmp_path_factory) -> Path:
+    """Scene 0 of seed 4242, default config (D405)."""
+    return write_tuberack_scan(tmp_path_factory.mktemp("cli_tuberack") / "scan", 4242, 0)
+
+
+@pytest.fixture(scope="module")
+def table_frame(tmp_path_factory) -> Path:
+    """A frame folder of the bare table (rack and tubes removed from scene 0)."""
+    trs = make_tuberack_scene(4242, 0)
+    s = trs.scene
+    table = Scene([b for b in s.bodies if b.name == "table"], s.lights, s.ambient, s.background)
+    cap = capture(Renderer(table), trs.global_view(), get_sensor(trs.config.sensor), trs.config.render,
+                  np.random.default_rng(3))
+    return save_frame(cap.frame, tmp_path_factory.mktemp("cli_table") / "table")
+
+
+def run(capsys, argv: list[str]) -> tuple[int, str, str]:
+    rc = main(["tuberack", "occupancy", *argv])
+    cap = capsys.readouterr()
+    assert "Traceback" not in cap.out + cap.err
+    return rc, cap.out, cap.err
+
+
+def error_lines(out: str, err: str) -> list[str]:
+    return [ln for ln in (out + err).splitlines() if ln.startswith("error:")]
+
+
+def test_occupancy_json_and_overlay(scan, tmp_path, capsys):
+    gt = json.loads((scan / "gt.json").read_text())
+    r, o = tmp_path / "out" / "r.json", tmp_path / "out" / "o.png"
+    rc, out, err = run(capsys, [str(scan / "global"), "--out", str(r), "--overlay", str(o)])
+    assert rc == 0, out + err
+    data = json.loads(r.read_text())
+    assert data["status"] == "ok" and data["method"] == "geometric"
+    assert data["occupancy"] == gt["occupancy"]
+    assert data["rack"] == gt["rack"] and data["frame"] == str(scan / "global")
+    assert len(data["slots"]) == 50 and np.array(data["rack_pose_camera"]).shape == (4, 4)
+    img = cv2.imread(str(o), cv2.IMREAD_COLOR)
+    assert img is not None and img.shape == (480, 640, 3)
+    n = sum(map(sum, gt["occupancy"]))
+    assert f"{n}/50 slots occupied" in " ".join(out.split())
+    rows = [ln.split()[2:] for ln in out.splitlines() if ln.strip().startswith("row ")]
+    assert [[x == "#" for x in row] for row in rows] == [[bool(v) for v in row] for row in gt["occupancy"]]
+
+
+def test_rack_yaml_is_found_in_the_scan_folder(scan, tmp_path, capsys):
+    copy = tmp_path / "scan"
+    shutil.copytree(scan, copy)
+    y = copy / "rack.yaml"
+    y.write_text(y.read_text().replace("name: rack_5x10", "name: my_rack"))
+    r = tmp_path / "r.json"
+    rc, out, err = run(capsys, [str(copy / "global"), "--out", str(r)])
+    assert rc == 0, out + err
+    assert json.loads(r.read_text())["rack"] == "my_rack"
+    # ... and it really is read: a broken one is reported.
+    y.write_text("rows: 5\n")
+    rc, out, err = run(capsys, [str(copy / "global")])
+    assert rc == 3 and len(error_lines(out, err)) == 1 and "rack.yaml" in err, out + err
+
+
+def test_explicit_rack_overrides_the_scan(scan, tmp_path, capsys):
+    other = tmp_path / "other.yaml"
+    other.write_text((scan / "rack.yaml").read_text().replace("name: rack_5x10", "name: explicit"))
+    r = tmp_path / "r.json"
+    rc, out, err = run(capsys, [str(scan / "global"), "--rack", str(other), "--out", str(r)])
+    assert rc == 0, out + err
+    assert json.loads(r.read_text())["rack"] == "explicit"
+
+
+def test_missing_rack_file_exits_3(scan, tmp_path, capsys):
+    rc, out, err = run(capsys, [str(scan / "global"), "--rack", str(tmp_path / "missing.yaml")])
+    lines = error_lines(out, err)
+    assert rc == 3 and len(lines) == 1 and "missing.yaml" in lines[0], out + err
+
+
+def test_unknown_method_exits_2(scan, capsys):
+    rc, out, err = run(capsys, [str(scan / "global"), "--method", "nope"])
+    lines = error_lines(out, err)
+    assert rc == 2 and len(lines) == 1 and "nope" in lines[0], out + err
+
+
+def test_learned_method_exits_3_with_one_error_line(scan, tmp_path, capsys):
+    r = tmp_path / "r.json"
+    rc, out, err = run(capsys, [str(scan / "global"), "--method", "learned", "--out", str(r)])
+    assert rc == 3 and len(error_lines(out, err)) == 1, out + err
+    assert json.loads(r.read_text())["status"] == "error"
+
+
+@pytest.mark.parametrize("method", ["auto", "geometric"])
+def test_frame_without_depth_exits_3(scan, tmp_path, capsys, method):
+    frame = tmp_path / "rgb_only"
+    shutil.copytree(scan / "global", frame)
+    (frame / "depth.png").unlink()
+    rc, out, err = run(capsys, [str(frame), "--method", method])
+    assert rc == 3 and len(error_lines(out, err)) == 1, out + err
+
+
+def test_missing_frame_folder_exits_3(tmp_path, capsys):
+    rc, out, err = run(capsys, [str(tmp_path / "nowhere")])
+    lines = error_lines(out, err)
+    assert rc == 3 and len(lines) == 1 and "nowhere" in lines[0], out + err
+
+
+def test_no_rack_frame_exits_0(table_frame, tmp_path, capsys):
+    r, o = tmp_path / "r.json", tmp_path / "o.png"
+    rc, out, err = run(capsys, [str(table_frame), "--out", str(r), "--overlay", str(o)])
+    assert rc == 0, out + err
+    assert "no_rack" in out and not error_lines(out, err)
+    data = json.loads(r.read_text())
+    assert data["status"] == "no_rack" and not any(map(any, data["occupancy"]))
+    assert o.is_file()
