@@ -72,25 +72,33 @@ def fit_plane(
     points: np.ndarray, threshold: float = 0.002, iterations: int = 500, seed: int = 0, refine: bool = True,
     max_points: int | None = 20000,
 ) -> Plane:
-    """RANSAC plane through (N, 3) points (Open3D ``segment_plane``), refined by least squares on its inliers.
+    """RANSAC plane through (N, 3) points, refined by least squares (SVD) on its inliers.
 
     ``threshold`` is the inlier distance in the points' units. The normal is oriented toward the origin (the camera)
-    so that heights above the plane are positive for a camera-frame cloud. RANSAC runs on a seeded random subset of
-    at most ``max_points`` points; the refinement and the returned inliers use all of them.
+    so that heights above the plane are positive for a camera-frame cloud. Hypotheses are scored on a seeded random
+    subset of at most ``max_points`` points; the refinement and the returned inliers use all of them. Deterministic
+    for a given seed (Open3D's ``segment_plane`` is multi-threaded and is not, which our tests and benchmarks need).
     """
-    import open3d as o3d
-
     P = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     P = P[np.all(np.isfinite(P), axis=1)]
     if len(P) < 3:
         raise NoDataError(f"plane fit needs at least 3 finite points, got {len(P)}")
-    o3d.utility.random.seed(seed)
-    sub = P
-    if max_points is not None and len(P) > max_points:
-        sub = P[np.random.default_rng(seed).choice(len(P), max_points, replace=False)]
-    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(sub))
-    model, _ = pcd.segment_plane(threshold, 3, iterations)
-    n, d = np.asarray(model[:3], dtype=float), float(model[3])
+    rng = np.random.default_rng(seed)
+    sub = P if max_points is None or len(P) <= max_points else P[rng.choice(len(P), max_points, replace=False)]
+    tri = sub[rng.integers(0, len(sub), (iterations, 3))]
+    nrm = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    length = np.linalg.norm(nrm, axis=1)
+    ok = length > 1e-12
+    if not ok.any():
+        raise NoDataError("plane fit: all sampled points are collinear")
+    nrm, tri = nrm[ok] / length[ok, None], tri[ok]
+    d_h = -np.einsum("ij,ij->i", nrm, tri[:, 0])
+    scores = np.zeros(len(nrm), np.int64)
+    for start in range(0, len(nrm), 64):  # bounded memory: 64 hypotheses x subset at a time
+        dist = np.abs(sub @ nrm[start:start + 64].T + d_h[start:start + 64])
+        scores[start:start + 64] = (dist <= threshold).sum(axis=0)
+    best = int(np.argmax(scores))
+    n, d = nrm[best], float(d_h[best])
     idx = np.flatnonzero(np.abs(P @ n + d) <= threshold)
     if refine and len(idx) >= 3:
         Q = P[idx]
@@ -99,8 +107,6 @@ def fit_plane(
         n = Vt[2]
         d = -float(n @ c)
         idx = np.flatnonzero(np.abs(P @ n + d) <= threshold)
-    norm = np.linalg.norm(n)
-    n, d = n / norm, d / norm
     if d < 0:  # origin on the positive side
         n, d = -n, -d
     rms = float(np.sqrt(np.mean((P[idx] @ n + d) ** 2))) if len(idx) else float("nan")

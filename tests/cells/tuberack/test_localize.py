@@ -68,12 +68,9 @@ def test_strict_thresholds_turn_a_good_fit_into_no_rack(d405_scans, rack):
     assert pose.T_camera_rack is not None and pose.quality["ecc"] < 0.999
 
 
-SHIFT_BUG = ("src bug: with the rack partly out of view the ECC grid fit settles on a whole-pitch shift of the grid "
-             "biased into the image; slots_in_view is computed from that wrong pose, so the frame is reported ok "
-             "with a pose 20-50 mm off")
 
 
-@pytest.mark.parametrize("dx", [0.25, -0.25, pytest.param(0.22, marks=pytest.mark.xfail(strict=True, raises=AssertionError, reason=SHIFT_BUG))])
+@pytest.mark.parametrize("dx", [0.25, -0.25, 0.22])
 def test_rack_mostly_out_of_view(live, rack, dx):
     view = live.shifted_global(dx)
     true_in_view = live.true_slots_in_view(view)
@@ -88,7 +85,6 @@ def test_rack_mostly_out_of_view(live, rack, dx):
     assert pose.status == "no_rack", (true_in_view, pose.quality)
 
 
-@pytest.mark.xfail(strict=True, raises=AssertionError, reason=SHIFT_BUG)
 @pytest.mark.parametrize("dx", [0.15, -0.15])
 def test_partly_visible_rack_ok_pose_is_accurate(live, rack, pose_error, dx):
     view = live.shifted_global(dx)

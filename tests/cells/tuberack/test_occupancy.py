@@ -194,9 +194,9 @@ def test_max_cap_offset_bounds_every_simulated_cap(rack):
 
 # ---------------------------------------------------------------------------------------------------- JSON
 
-TOP_KEYS = {"status", "message", "rows", "cols", "occupancy", "slots", "rack_pose_camera", "timing_ms",
-            # present in the implementation besides the documented ones
-            "method", "fit_quality"}
+# docs/tuberack.md, "Result JSON"
+TOP_KEYS = {"status", "message", "method", "rows", "cols", "occupancy", "slots", "rack_pose_camera", "fit_quality",
+            "timing_ms"}
 
 
 def _check_json(d: dict, res, rack) -> None:
@@ -205,8 +205,8 @@ def _check_json(d: dict, res, rack) -> None:
     assert (d["rows"], d["cols"]) == rack.shape
     assert np.array_equal(np.array(d["occupancy"]), res.occupancy.astype(int))
     assert all(v in (0, 1) and type(v) is int for row in d["occupancy"] for v in row)
-    # An "error" result ran no stage and has no timings; ok and no_rack results time both stages.
-    stages = set() if res.status == "error" else {"localize", "occupancy"}
+    # Every result times both stages (0 for a stage that did not run), as docs/tuberack.md documents.
+    stages = {"localize", "occupancy"}
     assert set(d["timing_ms"]) == stages and all(v >= 0 for v in d["timing_ms"].values())
     assert len(d["slots"]) == rack.rows * rack.cols
     for sj, s in zip(d["slots"], res.slots):

@@ -33,6 +33,7 @@ class LocalizeConfig:
     grid_mm: float = 1.0  # raster cell in the plate plane (a D405 pixel spans ~0.7 mm at 0.27 m)
     min_ecc: float = 0.45  # below this correlation the template does not match: no rack
     min_slots_in_view: float = 0.6  # fraction of slot centres that must project inside the image
+    min_outline_ratio: float = 0.92  # measured footprint / rack size, each side; shorter = clipped: no pose
     footprint_depth_m: float = 0.02  # points less than this below the plate belong to the rack's footprint
     min_plate_points: int = 300  # a black rack under passive stereo keeps only ~15 % of its plate pixels
 
@@ -170,6 +171,12 @@ def localize_rack(frame: RGBDFrame, rack: RackModel, config: LocalizeConfig = Lo
         "outline_mm": [round(m * config.grid_mm, 1) for m in measured],
         "expected_outline_mm": [round(e * config.grid_mm, 1) for e in expected],
     }
+    short = min(m / e for m, e in zip(measured, expected))
+    if short < config.min_outline_ratio:
+        # The footprint is cut short (rack at the image border or largely hidden): the grid could lock on a
+        # whole-pitch shift, so no pose is better than a wrong one.
+        return RackPose("no_rack", f"rack partly out of view or hidden (outline {quality['outline_mm']} mm of "
+                        f"{quality['expected_outline_mm']} mm)", T, quality)
     if in_view < config.min_slots_in_view:
         return RackPose("no_rack", f"rack mostly out of view ({100 * in_view:.0f} % of slots visible)", T, quality)
     if rho < config.min_ecc:

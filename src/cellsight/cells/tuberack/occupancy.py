@@ -103,7 +103,8 @@ def max_cap_offset_m(rack: RackModel, height_above_floor_m: float, min_tube_diam
 
 def empty_result(rack: RackModel, status: str, message: str, pose: RackPose | None = None) -> OccupancyResult:
     slots = [SlotResult(r, c, False, 0.0) for r in range(rack.rows) for c in range(rack.cols)]
-    return OccupancyResult(status, rack.rows, rack.cols, np.zeros(rack.shape, bool), slots, pose, message=message)
+    return OccupancyResult(status, rack.rows, rack.cols, np.zeros(rack.shape, bool), slots, pose, message=message,
+                           timing_ms={"localize": 0.0, "occupancy": 0.0})
 
 
 def occupancy_geometric(frame: RGBDFrame, rack: RackModel, config: OccupancyConfig = OccupancyConfig(),
