@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -381,6 +382,3 @@ def write_tuberack_scan(out_dir: str | Path, seed: int, index: int, config: Tube
     write_json(out / "gt.json", gt)
     return out
 
-
-# Needed by write_tuberack_scan's signature.
-from pathlib import Path  # noqa: E402
