@@ -1,6 +1,7 @@
 # Two-command setup: `make demo` and `make test`. Both build .venv/ on first use.
 VENV := .venv
 STAMP := $(VENV)/.cellsight-installed
+TEST_STAMP := $(VENV)/.cellsight-test-installed
 DEMO_DIR := demo_out
 
 .PHONY: demo test install train-env lint bench clean
@@ -8,6 +9,10 @@ DEMO_DIR := demo_out
 $(STAMP): pyproject.toml scripts/setup.sh
 	bash scripts/setup.sh
 	@touch $(STAMP)
+
+$(TEST_STAMP): pyproject.toml scripts/setup.sh
+	bash scripts/setup.sh --test
+	@touch $(STAMP) $(TEST_STAMP)
 
 install: $(STAMP)
 
@@ -17,7 +22,7 @@ train-env: $(STAMP)
 demo: $(STAMP)
 	bash scripts/demo.sh $(DEMO_DIR)
 
-test: $(STAMP)
+test: $(TEST_STAMP)
 	$(VENV)/bin/python -m pytest -q
 
 lint: $(STAMP)

@@ -1,6 +1,8 @@
 #!/usr/bin/env bash
-# Builds the project environment in .venv/ (idempotent). Usage: scripts/setup.sh [--train]
-#   --train  also installs PyTorch for training/export (CPU wheel torch==2.13.0 when it is available locally).
+# Builds the project environment in .venv/ (idempotent). Usage: scripts/setup.sh [--train|--test]
+#   (none)   the core + dev tools: enough for `make demo`
+#   --train  also PyTorch (CPU wheel torch==2.13.0 when it is available locally) and ONNX, for training/export
+#   --test   --train plus the `depth` extra (transformers), so the tests cover export parity and model loaders
 set -euo pipefail
 cd "$(dirname "$0")/.."
 VENV=.venv
@@ -30,10 +32,12 @@ if [ ! -x "$VENV/bin/python" ]; then
   "$PY" -m venv "$VENV"
 fi
 "$VENV/bin/python" -m pip install -q --upgrade pip >/dev/null 2>&1 || true
-if [ "${1:-}" = "--train" ]; then
+if [ "${1:-}" = "--train" ] || [ "${1:-}" = "--test" ]; then
   # The CPU build lies on this machine's disk; a plain 'torch' would pull a multi-GB CUDA build.
   "$VENV/bin/python" -m pip install -q "torch==2.13.0" || "$VENV/bin/python" -m pip install -q "torch>=2.4"
-  "$VENV/bin/python" -m pip install -q -e ".[dev,train]"
+  extras="dev,train"
+  [ "${1:-}" = "--test" ] && extras="dev,train,depth"
+  "$VENV/bin/python" -m pip install -q -e ".[$extras]"
 else
   "$VENV/bin/python" -m pip install -q -e ".[dev]"
 fi

@@ -28,7 +28,7 @@ def conditions() -> list[dict[str, Any]]:
 
 
 def run(n_per_condition: int = 10, sensor: str = "d405", image_size: tuple[int, int] = (848, 480),
-        methods: tuple[str, ...] = ("geometric", "learned"), progress: Any = None) -> dict[str, Any]:
+        methods: tuple[str, ...] = ("geometric", "learned", "auto"), progress: Any = None) -> dict[str, Any]:
     from cellsight.bench.sim import cpu_name
     from cellsight.cells.tuberack import estimate_occupancy
     from cellsight.core.rack import RackModel

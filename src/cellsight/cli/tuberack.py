@@ -28,6 +28,8 @@ def occupancy(
     out: Path | None = typer.Option(None, "--out", help="Write the result JSON here."),
     overlay: Path | None = typer.Option(None, "--overlay", help="Write a PNG with the fitted grid and occupancy."),
     method: str = typer.Option("auto", "--method", help="geometric | learned | auto"),
+    depth_model: Path | None = typer.Option(None, "--depth-model", help="Local Depth Anything V2 folder (RGB-only "
+                                            "frames, learned method); default $CELLSIGHT_DEPTH_ANYTHING."),
 ) -> None:
     """Localise the rack and decide which slots hold a tube."""
     import cv2
@@ -41,7 +43,7 @@ def occupancy(
     rack_path = find_rack_yaml(frame_dir, rack)
     model = RackModel.from_yaml(rack_path) if rack_path else RackModel.standard()
     frame = load_frame(frame_dir)
-    res = estimate_occupancy(frame, model, method)
+    res = estimate_occupancy(frame, model, method, depth_model=depth_model)
     data = res.to_json()
     data["frame"] = str(frame_dir)
     data["rack"] = model.name

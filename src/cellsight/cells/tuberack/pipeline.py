@@ -2,7 +2,17 @@
 
 from __future__ import annotations
 
-from cellsight.cells.tuberack.occupancy import OccupancyConfig, OccupancyResult, empty_result, occupancy_geometric
+import os
+import time
+from pathlib import Path
+
+from cellsight.cells.tuberack.occupancy import (
+    OccupancyConfig,
+    OccupancyResult,
+    SlotResult,
+    empty_result,
+    occupancy_geometric,
+)
 from cellsight.core.errors import UsageError
 from cellsight.core.frame import RGBDFrame
 from cellsight.core.rack import RackModel
@@ -10,12 +20,56 @@ from cellsight.core.rack import RackModel
 METHODS = ("geometric", "learned", "auto")
 #: Below this share of valid depth pixels the geometric method has too little to work with.
 MIN_VALID_DEPTH = 0.2
+#: Geometric slots at or below this confidence saw neither a cap, tube surface nor an empty floor ("unknown").
+UNKNOWN_CONFIDENCE = 0.5
+#: Environment variable naming a local Depth Anything V2 folder for RGB-only frames.
+DEPTH_MODEL_ENV = "CELLSIGHT_DEPTH_ANYTHING"
+
+
+def learned_available() -> bool:
+    from cellsight.cells.tuberack.learned import MODEL_FILE
+    from cellsight.models.runtime import MODELS_DIR
+
+    return (MODELS_DIR / MODEL_FILE).is_file()
+
+
+def occupancy_learned(frame: RGBDFrame, rack: RackModel, depth_model: str | os.PathLike[str] | None = None
+                      ) -> OccupancyResult:
+    """The paper's design: depth (sensor, or Depth Anything V2 relative depth for RGB-only frames) -> CNN ->
+    rows x cols probabilities. No rack pose or cap centres."""
+    from cellsight.cells.tuberack.learned import predict_probabilities
+
+    t0 = time.perf_counter()
+    if not learned_available():
+        return empty_result(rack, "error", "no learned occupancy model is installed (cellsight train occupancy)")
+    if frame.depth_m is not None and frame.valid_depth().mean() >= MIN_VALID_DEPTH:
+        depth, inverse = frame.depth_m, False
+    elif frame.rgb is not None:
+        path = depth_model or os.environ.get(DEPTH_MODEL_ENV)
+        if not path:
+            return empty_result(rack, "error", "RGB-only frame: the learned method needs Depth Anything V2 "
+                                f"(--depth-model PATH or ${DEPTH_MODEL_ENV})")
+        from cellsight.depth.depth_anything import DepthAnything
+
+        depth, inverse = DepthAnything(Path(path)).relative_depth(frame.rgb), True
+    else:
+        return empty_result(rack, "error", "frame has neither usable depth nor rgb")
+    prob = predict_probabilities(depth, rack.rows, rack.cols, inverse)
+    occ = prob > 0.5
+    slots = [SlotResult(r, c, bool(occ[r, c]), float(max(prob[r, c], 1 - prob[r, c])))
+             for r in range(rack.rows) for c in range(rack.cols)]
+    return OccupancyResult("ok", rack.rows, rack.cols, occ, slots, None, method="learned",
+                           timing_ms={"localize": 0.0, "occupancy": 1000 * (time.perf_counter() - t0)})
 
 
 def estimate_occupancy(frame: RGBDFrame, rack: RackModel, method: str = "auto",
-                       config: OccupancyConfig = OccupancyConfig()) -> OccupancyResult:
-    """Localise ``rack`` in ``frame`` and decide each slot. ``method``: geometric (needs depth), learned, or auto
-    (geometric when the frame has usable depth, learned otherwise).
+                       config: OccupancyConfig = OccupancyConfig(),
+                       depth_model: str | os.PathLike[str] | None = None) -> OccupancyResult:
+    """Localise ``rack`` in ``frame`` and decide each slot.
+
+    ``method``: geometric (needs depth); learned (the CNN; RGB-only frames through Depth Anything V2 given by
+    ``depth_model``); auto = geometric when the frame has usable depth — with the CNN deciding the slots the geometry
+    could not see (no cap, no tube surface, no empty floor visible) — and learned otherwise.
 
     >>> result = estimate_occupancy(load_frame("scan/global"), RackModel.standard())  # doctest: +SKIP
     >>> result.occupancy.shape
@@ -24,14 +78,27 @@ def estimate_occupancy(frame: RGBDFrame, rack: RackModel, method: str = "auto",
     if method not in METHODS:
         raise UsageError(f"unknown occupancy method {method!r}; choose one of {', '.join(METHODS)}")
     has_depth = frame.depth_m is not None and frame.valid_depth().mean() >= MIN_VALID_DEPTH
-    if method == "auto":
-        method = "geometric" if has_depth else "learned"
-    if method == "learned":
-        res = empty_result(rack, "error", "the learned occupancy model is not available in this version "
-                                          "(use --method geometric on a frame with depth)")
-        res.method = "learned"
-        return res
+    if method == "learned" or (method == "auto" and not has_depth):
+        return occupancy_learned(frame, rack, depth_model)
     if not has_depth:
         return empty_result(rack, "error", "geometric occupancy needs depth (frame has "
                             f"{0 if frame.depth_m is None else round(100 * frame.valid_depth().mean())} % valid)")
-    return occupancy_geometric(frame, rack, config)
+    res = occupancy_geometric(frame, rack, config)
+    if method == "auto" and res.status == "ok" and learned_available():
+        unknown = [s for s in res.slots if not s.occupied and s.confidence <= UNKNOWN_CONFIDENCE]
+        if unknown:
+            from cellsight.cells.tuberack.learned import predict_probabilities
+
+            t0 = time.perf_counter()
+            prob = predict_probabilities(frame.depth_m, rack.rows, rack.cols)
+            for s in unknown:
+                p = float(prob[s.row, s.col])
+                # The CNN's vote, capped below the geometric confidences: nothing in view supports it.
+                s.occupied, s.confidence = p > 0.5, 0.5 + 0.3 * abs(2 * p - 1)
+                res.occupancy[s.row, s.col] = s.occupied
+            res.timing_ms["learned"] = 1000 * (time.perf_counter() - t0)
+        res.method = "auto"
+    return res
+
+
+__all__ = ["METHODS", "estimate_occupancy", "learned_available", "occupancy_learned"]

@@ -1,0 +1,37 @@
+"""``cellsight train ...``: reproduce our shipped models (needs the `train` extra: `make train-env`)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+from cellsight.cli.common import progress, say
+from cellsight.core.errors import UsageError
+
+app = typer.Typer(help="Train the models we ship (PyTorch on the CPU; exported to ONNX).", no_args_is_help=True)
+
+
+def _need_torch() -> None:
+    try:
+        import torch  # noqa: F401
+    except ImportError:
+        raise UsageError("training needs PyTorch: run `make train-env` (or pip install 'cellsight[train]')") from None
+
+
+@app.command("occupancy")
+def occupancy(
+    out: Path = typer.Option(Path("models_out/occupancy"), "--out", help="Folder for the ONNX model and its card."),
+    scenes: int = typer.Option(2400, "--scenes", min=10, help="Training scans."),
+    val: int = typer.Option(240, "--val", min=10, help="Validation scans."),
+    epochs: int = typer.Option(14, "--epochs", min=1),
+    seed: int = typer.Option(0, "--seed"),
+) -> None:
+    """Learned occupancy CNN on simulated depth (about 15-20 minutes on 2 cores with the defaults)."""
+    _need_torch()
+    from cellsight.train.occupancy import train
+
+    m = train(out, scenes, val, epochs, seed=seed, progress=progress, log=say)
+    say(f"wrote {out / 'occupancy_cnn.onnx'} ({m['onnx_bytes'] / 1e6:.2f} MB): val slot accuracy "
+        f"{m['val_slot_accuracy']:.4f}, exact match {m['val_exact_match']:.3f}; copy it to "
+        f"src/cellsight/models/occupancy/ to ship it")

@@ -1,0 +1,1 @@
+"""Monocular depth for RGB-only frames (optional extra `depth`)."""
