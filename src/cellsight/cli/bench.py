@@ -58,3 +58,25 @@ def tuberack_occupancy(
                 say(f"  {name:10s} acc {r['slot_accuracy']:.4f}  exact {r['exact_match']:.2f}  "
                     f"cap {r['cap_error_px_median']} px  {r['latency_ms_median']} ms  ({r['scenes']} scenes)")
     say(f"summary in {out / 'summary.json'}")
+
+
+@app.command("calibration")
+def calibration(
+    out: Path = typer.Option(Path("bench_out/calibration"), "--out", help="Folder for summary.json."),
+    quick: bool = typer.Option(False, "--quick", help="30 trials per cell instead of 200."),
+    trials: int = typer.Option(200, "--trials", min=5),
+) -> None:
+    """Point-pair calibration sweeps (noise x pairs x outliers), every method side by side."""
+    from cellsight.bench.calibration import run
+    from cellsight.cli.common import progress
+
+    s = run(30 if quick else trials, progress=progress)
+    write_json(s, out / "summary.json")
+    say("sigma  pairs outl  method          rot(deg)  trans(mm)  check RMS (mm)")
+    for r in s["rows"]:
+        say(f"{r['sigma_mm']:5.1f} {r['pairs']:6d} {r['outliers']:4.0%}  {r['method']:14s}  {r['rot_deg_median']:8.3f}"
+            f"  {r['trans_mm_median']:9.2f}  {r['check_rms_mm_median']:8.2f} (p95 {r['check_rms_mm_p95']:.2f})")
+    k = s["six_pairs_sigma1"]["kabsch"]
+    say(f"6 pairs, sigma 1 mm: kabsch rot {k['rot_deg_median']:.3f} deg, trans {k['trans_mm_median']:.2f} mm; "
+        f"check RMS {s['rms_ratio_kabsch_vs_pinv']:.2f} x pinv; RANSAC with 10 % outliers "
+        f"{s['ransac_10pct_outliers_ratio']:.2f} x the clean case")
