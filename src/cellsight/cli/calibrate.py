@@ -39,3 +39,51 @@ def points(
         err = fit.rotation_orthogonality_error
         say(f"  note: pinv does not constrain the rotation (orthogonality error {err:.2e})")
     say(f"  wrote {out} and {png}")
+
+
+@app.command("handeye")
+def handeye(
+    frames: Path = typer.Argument(..., help="Folder of frame folders (sorted by name), one per robot pose."),
+    poses: Path = typer.Option(..., "--poses", help="Robot poses T_base_gripper: JSON (4x4 or xyz+quat_xyzw) or CSV."),
+    board: Path = typer.Option(..., "--board", help="ChArUco board.yaml."),
+    out: Path = typer.Option(..., "--out", help="T.json to write (plus an easy_handeye YAML beside it)."),
+    mode: str = typer.Option("eye_in_hand", "--mode", help="eye_in_hand | eye_to_hand"),
+    method: str = typer.Option("all", "--method", help="all | tsai | park | horaud | andreff | daniilidis | shah | li"),
+) -> None:
+    """AX = XB hand-eye calibration from robot poses and ChArUco detections."""
+    from cellsight.calib.board import CharucoSpec, detect_board_pose
+    from cellsight.calib.handeye import calibrate_handeye, load_poses
+    from cellsight.core.errors import InputError, NoDataError
+    from cellsight.core.frame import load_frame
+
+    spec = CharucoSpec.from_yaml(board)
+    robot = load_poses(poses)
+    if not frames.is_dir():
+        raise InputError(f"{frames}: no such folder of frames")
+    dirs = sorted(d for d in frames.iterdir() if (d / "camera.json").is_file())
+    if len(dirs) != len(robot):
+        raise InputError(f"{len(dirs)} frame folders in {frames} but {len(robot)} robot poses in {poses}")
+    A, B, skipped = [], [], []
+    for d, T in zip(dirs, robot):
+        f = load_frame(d, check_depth=False)
+        if f.rgb is None:
+            raise InputError(f"{d}: hand-eye calibration needs rgb.png")
+        try:
+            B.append(detect_board_pose(f.rgb, f.intrinsics, spec)[0])
+            A.append(T)
+        except NoDataError:
+            skipped.append(d.name)
+    res = calibrate_handeye(A, B, mode, method)
+    data = res.to_json()
+    data["poses_used"], data["poses_skipped"] = len(A), skipped
+    write_json(data, out)
+    yaml_path = out.with_name(out.stem + "_easy_handeye.yaml")
+    yaml_path.write_text(res.easy_handeye_yaml())
+    say(f"{mode}: {len(A)} poses used" + (f", board not found in {', '.join(skipped)}" if skipped else ""))
+    for name, r in res.methods.items():
+        mark = "*" if name == res.method else " "
+        if r.T is None:
+            say(f" {mark} {name:11s} {r.status}")
+        else:
+            say(f" {mark} {name:11s} residual {r.rot_deg:.3f} deg, {r.trans_mm:.2f} mm  ({r.status})")
+    say(f"  best: {res.method}; wrote {out} and {yaml_path}")

@@ -79,3 +79,20 @@ def tuberack(
             for f in progress(as_completed(futures), n, "rendering tube racks"):
                 f.result()
     say(f"wrote {n} tube-rack scan(s) to {out} (sensor {sensor}{', with local views' if local_views else ''})")
+
+
+@app.command("handeye")
+def handeye(
+    n: int = typer.Option(15, "--n", min=3, help="Robot poses."),
+    mode: str = typer.Option("eye_in_hand", "--mode", help="eye_in_hand | eye_to_hand"),
+    seed: int = typer.Option(0, "--seed"),
+    out: Path = typer.Option(..., "--out", help="Output: frames/NNN/, poses.json, board.yaml, gt.json."),
+) -> None:
+    """A simulated hand-eye calibration run with a ChArUco board."""
+    from cellsight.calib.handeye import MODES
+    from cellsight.sim.scenes.board import simulate_handeye
+
+    if mode not in MODES:
+        raise UsageError(f"unknown mode {mode!r}; choose eye_in_hand or eye_to_hand")
+    simulate_handeye(n, mode, seed).write(out)
+    say(f"wrote {n} {mode} calibration views to {out}")

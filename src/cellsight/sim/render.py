@@ -127,6 +127,8 @@ class Renderer:
             self._tex_off[i] = np.random.default_rng([m.texture_seed, i]).uniform(0, textures.PERIOD, 2)
         self._textured = bool((self._tex_kind >= 0).any())
         self._albedo_T = np.ascontiguousarray(self._albedo.T)
+        self._images = [(i, b) for i, b in enumerate(scene.bodies) if b.material.image is not None]
+        self._image_lin = {i: _srgb_to_linear_u8(b.material.image) for i, b in self._images}
         self._tex_a_T, self._tex_b_T = np.ascontiguousarray(self._tex_a.T), np.ascontiguousarray(self._tex_b.T)
 
     def _rays(self, origins: np.ndarray, dirs: np.ndarray) -> object:
@@ -139,6 +141,26 @@ class Renderer:
     def _occluded(self, origins: np.ndarray, dirs: np.ndarray) -> np.ndarray:
         """Shadow rays: True where something lies between origin and origin + dir (dir length = distance)."""
         return self._rc.test_occlusions(self._rays(origins, dirs), tnear=0.0, tfar=1.0).numpy().astype(bool)
+
+    def _sample_image(self, i: int, body: object, p_world: np.ndarray) -> np.ndarray:
+        """Linear albedo (3, M) of an image-textured body at world points (3, M): bilinear lookup in the image
+        laid on the body's z = 0 plane (columns along +x, rows along -y, centred)."""
+        import cv2
+
+        T = np.asarray(body.T_world_body, float)
+        pb = T[:3, :3].T @ (p_world - T[:3, 3:4])
+        img = self._image_lin[i]
+        h, w = img.shape[:2]
+        sx, sy = body.material.image_size_m
+        u = ((pb[0] / sx + 0.5) * w - 0.5).astype(np.float32)
+        v = ((0.5 - pb[1] / sy) * h - 0.5).astype(np.float32)
+        m = len(u)
+        cols = 1024  # remap maps must stay below 32767 a side: fold the M samples into rows of 1024
+        pad = (-m) % cols
+        mu = np.pad(u, (0, pad)).reshape(-1, cols)
+        mv = np.pad(v, (0, pad)).reshape(-1, cols)
+        out = cv2.remap(img, mu, mv, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REPLICATE).reshape(-1, 3)[:m]
+        return np.ascontiguousarray(out.T)
 
     def render(self, view: View, config: RenderConfig = RenderConfig(), rng: np.random.Generator | None = None
                ) -> RenderOutput:
@@ -196,6 +218,10 @@ class Renderer:
             albedo *= factor
             np.clip(albedo, 0.0, 1.0, out=albedo)
 
+        for i, b in self._images:
+            sel = np.flatnonzero(body == i)
+            if len(sel):
+                albedo[:, sel] = self._sample_image(i, b, p[:, sel])
         lin = albedo * np.asarray(self.scene.ambient, np.float32)[:, None]
         spec_total = np.zeros(len(t), np.float32)
         spec_gain, shin = np.take(self._spec, body), np.take(self._shin, body)
@@ -242,6 +268,11 @@ class Renderer:
             depth, np.ascontiguousarray(normals.T).reshape(H, W, 3), inst.reshape(H, W), cls.reshape(H, W), rgb,
             albedo_lum.reshape(H, W), spec_total.reshape(H, W), lum, np.where(ok, cos_inc, 0).reshape(H, W),
         )
+
+
+def _srgb_to_linear_u8(img: np.ndarray) -> np.ndarray:
+    x = np.asarray(img, np.float32) / 255.0
+    return np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4).astype(np.float32)
 
 
 def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:

@@ -29,6 +29,10 @@ class Material:
     texture_strength: float = 0.08
     texture_axis: tuple[float, float, float] = (1.0, 0.0, 0.0)
     texture_seed: int = 0
+    #: Optional image texture (H, W, 3) uint8 sRGB laid on the body's z = 0 plane, centred, ``image_size_m`` wide
+    #: and high (image rows run along -y): a printed calibration board, a label. Replaces albedo where it lands.
+    image: np.ndarray | None = field(default=None, compare=False, repr=False)
+    image_size_m: tuple[float, float] = (0.1, 0.1)
 
     @property
     def shininess(self) -> float:

@@ -1,0 +1,141 @@
+"""Hand-eye calibration: exact synthetic AX = XB, simulated ChArUco runs (both modes), pose files, CLI."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from cellsight.calib.board import CharucoSpec, detect_board_pose
+from cellsight.calib.handeye import HAND_EYE, ROBOT_WORLD, calibrate_handeye, load_poses
+from cellsight.cli.main import main
+from cellsight.core.errors import ConfigError, InputError, NoDataError, UsageError
+from cellsight.core.transforms import invert, make_transform, to_xyz_quat
+from cellsight.sim.scenes.board import simulate_handeye
+
+
+def _err(T_est, T_true):
+    d = invert(T_true) @ T_est
+    ang = np.degrees(np.arccos(np.clip((np.trace(d[:3, :3]) - 1) / 2, -1, 1)))
+    return float(ang), 1000 * float(np.linalg.norm(d[:3, 3]))
+
+
+def _random_T(rng, t_scale=0.3):
+    return make_transform(Rotation.random(random_state=rng).as_matrix(), rng.uniform(-t_scale, t_scale, 3))
+
+
+@pytest.mark.parametrize("mode", ["eye_in_hand", "eye_to_hand"])
+def test_exact_synthetic_poses_are_solved_by_every_method(mode):
+    rng = np.random.default_rng(0)
+    X, Y = _random_T(rng, 0.1), _random_T(rng, 0.5)  # hand-eye and the constant board pose
+    A = [_random_T(rng) for _ in range(12)]
+    if mode == "eye_in_hand":  # A X B = Y  ->  B = X^-1 A^-1 Y
+        B = [invert(X) @ invert(a) @ Y for a in A]
+    else:  # A^-1 X B = Y  ->  B = X^-1 A Y
+        B = [invert(X) @ a @ Y for a in A]
+    res = calibrate_handeye(A, B, mode, "all")
+    expected = set(HAND_EYE) | (set(ROBOT_WORLD) if mode == "eye_in_hand" else set())
+    assert set(res.methods) == expected
+    for name, r in res.methods.items():
+        assert r.T is not None, name
+        rot, trans = _err(r.T, X)
+        assert rot < 1e-3 and trans < 1e-2, (name, rot, trans)
+        assert r.trans_mm < 1e-2
+    d = res.to_json()
+    assert d["method"] in expected and ("T_gripper_camera" if mode == "eye_in_hand" else "T_base_camera") in d
+
+
+@pytest.fixture(scope="module", params=["eye_in_hand", "eye_to_hand"])
+def simulated(request):
+    return simulate_handeye(15, request.param, seed=3)
+
+
+def test_simulated_charuco_run_meets_the_accuracy_target(simulated):
+    s = simulated
+    A, B = [], []
+    for T, cap in zip(s.T_base_gripper, s.frames):
+        Tcb, n, rms = detect_board_pose(cap.frame.rgb, s.intrinsics, s.spec)
+        assert n >= 8 and rms < 1.0
+        A.append(T)
+        B.append(Tcb)
+    res = calibrate_handeye(A, B, s.mode, "all")
+    rot, trans = _err(res.T, s.X_true)
+    assert rot < 0.2 and trans < 1.0, (res.method, rot, trans)
+    assert res.methods[res.method].trans_mm < 2.0
+    yaml_text = res.easy_handeye_yaml()
+    assert f"eye_on_hand: {'true' if s.mode == 'eye_in_hand' else 'false'}" in yaml_text and "qw:" in yaml_text
+
+
+def test_board_pose_matches_the_rendered_truth(simulated):
+    s = simulated
+    cap = s.frames[0]
+    Tcb, _, _ = detect_board_pose(cap.frame.rgb, s.intrinsics, s.spec)
+    if s.mode == "eye_in_hand":
+        T_true = invert(cap.frame.T_world_camera) @ s.T_board
+    else:
+        T_true = invert(cap.frame.T_world_camera) @ s.T_base_gripper[0] @ s.T_board
+    rot, trans = _err(Tcb, T_true)
+    assert rot < 0.5 and trans < 2.0  # the robot pose carries its small reported-pose noise
+
+
+def test_no_board_in_view_is_no_data():
+    img = np.full((120, 160, 3), 128, np.uint8)
+    from cellsight.core.camera import CameraIntrinsics
+
+    with pytest.raises(NoDataError):
+        detect_board_pose(img, CameraIntrinsics(160, 120, 150, 150, 79.5, 59.5), CharucoSpec())
+
+
+def test_usage_and_input_errors():
+    rng = np.random.default_rng(1)
+    A = [_random_T(rng) for _ in range(5)]
+    with pytest.raises(UsageError):
+        calibrate_handeye(A, A, "eye_in_hand", "magic")
+    with pytest.raises(UsageError):
+        calibrate_handeye(A, A, "eye_to_hand", "shah")  # robot-world methods are eye_in_hand only here
+    with pytest.raises(UsageError):
+        calibrate_handeye(A, A, "sideways")
+    with pytest.raises(InputError, match="robot poses but"):
+        calibrate_handeye(A, A[:4])
+    with pytest.raises(InputError, match="at least 3"):
+        calibrate_handeye(A[:2], A[:2])
+    with pytest.raises(ConfigError):
+        CharucoSpec(7, 5, 0.04, 0.05)
+
+
+def test_pose_files_json_and_csv(tmp_path):
+    rng = np.random.default_rng(2)
+    Ts = [_random_T(rng) for _ in range(4)]
+    (tmp_path / "p.json").write_text(json.dumps([T.tolist() for T in Ts]))
+    assert all(np.allclose(a, b) for a, b in zip(load_poses(tmp_path / "p.json"), Ts))
+    rows = ["x,y,z,qx,qy,qz,qw"] + [",".join(f"{v:.12f}" for v in (*to_xyz_quat(T)[0], *to_xyz_quat(T)[1])) for T in Ts]
+    (tmp_path / "p.csv").write_text("\n".join(rows) + "\n")
+    assert all(np.allclose(a, b, atol=1e-9) for a, b in zip(load_poses(tmp_path / "p.csv"), Ts))
+    xq = [{"xyz": to_xyz_quat(T)[0].tolist(), "quat_xyzw": to_xyz_quat(T)[1].tolist()} for T in Ts]
+    (tmp_path / "q.json").write_text(json.dumps({"poses": xq}))
+    assert all(np.allclose(a, b, atol=1e-9) for a, b in zip(load_poses(tmp_path / "q.json"), Ts))
+    (tmp_path / "bad.json").write_text(json.dumps([np.eye(3).tolist()]))
+    with pytest.raises(InputError):
+        load_poses(tmp_path / "bad.json")
+
+
+def test_cli_sim_and_calibrate(tmp_path, capsys):
+    out = tmp_path / "he"
+    assert main(["sim", "handeye", "--n", "10", "--seed", "5", "--out", str(out)]) == 0
+    args = ["calibrate", "handeye", str(out / "frames"), "--poses", str(out / "poses.json"), "--board",
+            str(out / "board.yaml"), "--out", str(tmp_path / "T.json")]
+    assert main(args) == 0
+    d = json.loads((tmp_path / "T.json").read_text())
+    truth = json.loads((out / "gt.json").read_text())["T_gripper_camera"]
+    rot, trans = _err(np.array(d["T_gripper_camera"]), np.array(truth))
+    assert rot < 0.3 and trans < 1.5 and d["poses_used"] == 10
+    assert (tmp_path / "T_easy_handeye.yaml").is_file()
+    # Mismatched pose count: one clear line, exit 3.
+    poses = json.loads((out / "poses.json").read_text())
+    (out / "poses.json").write_text(json.dumps(poses[:-1]))
+    capsys.readouterr()
+    assert main(args) == 3
+    err = capsys.readouterr().err
+    assert err.startswith("error:") and "robot poses" in err and "Traceback" not in err
