@@ -74,12 +74,19 @@ def test_simulated_charuco_run_meets_the_accuracy_target(simulated):
 
 def test_board_pose_matches_the_rendered_truth(simulated):
     s = simulated
-    cap = s.frames[1]
+    found = []
+    for i, c in enumerate(s.frames):
+        try:
+            found.append((detect_board_pose(c.frame.rgb, s.intrinsics, s.spec)[1], i))
+        except NoDataError:
+            pass
+    i = max(found)[1]  # the most complete view: few coplanar corners leave PnP's planar ambiguity open
+    cap = s.frames[i]
     Tcb, _, _ = detect_board_pose(cap.frame.rgb, s.intrinsics, s.spec)
     if s.mode == "eye_in_hand":
         T_true = invert(cap.frame.T_world_camera) @ s.T_board
     else:
-        T_true = invert(cap.frame.T_world_camera) @ s.T_base_gripper[0] @ s.T_board
+        T_true = invert(cap.frame.T_world_camera) @ s.T_base_gripper[i] @ s.T_board
     rot, trans = _err(Tcb, T_true)
     assert rot < 0.5 and trans < 2.0  # the robot pose carries its small reported-pose noise
 
