@@ -87,4 +87,72 @@ def run(trials: int = 200, seed: int = 0, progress: Any = None) -> dict[str, Any
         "targets": {"rot_deg": 0.2, "trans_mm": 1.5, "rms_ratio_vs_pinv": 0.6, "ransac_ratio": 1.5},
         "paper": {"grasp_error_mean_mm": 5.61, "grasp_error_max_mm": 9.85, "method": "pinv, 6 pairs"},
         "trials": trials, "seed": seed, "date": time.strftime("%Y-%m-%d"),
+        "handeye": handeye_sweep(max(10, trials // 5), seed),
     }
+
+
+def handeye_sweep(trials: int = 30, seed: int = 0, rendered: bool = True) -> dict[str, Any]:
+    """AX = XB under robot-pose noise (synthetic board poses with 0.2 mm / 0.05 deg detection noise), 15 poses,
+    both modes, every method; plus one rendered ChArUco run per mode (the full image pipeline)."""
+    from cellsight.calib.handeye import calibrate_handeye
+    from cellsight.core.transforms import invert, make_transform
+
+    def rand_T(rng: np.random.Generator, t: float) -> np.ndarray:
+        return make_transform(Rotation.random(random_state=rng).as_matrix(), rng.uniform(-t, t, 3))
+
+    def noisy(rng: np.random.Generator, T: np.ndarray, mm: float, deg: float) -> np.ndarray:
+        dR = Rotation.from_rotvec(np.radians(rng.normal(0, deg, 3))).as_matrix()
+        return make_transform(T[:3, :3] @ dR, T[:3, 3] + rng.normal(0, mm / 1000, 3))
+
+    def err(T: np.ndarray, X: np.ndarray) -> tuple[float, float]:
+        d = invert(X) @ T
+        return (math.degrees(math.acos(np.clip((np.trace(d[:3, :3]) - 1) / 2, -1, 1))),
+                1000 * float(np.linalg.norm(d[:3, 3])))
+
+    rows = []
+    for mode in ("eye_in_hand", "eye_to_hand"):
+        for mm, deg in ((0.05, 0.01), (0.2, 0.05), (0.5, 0.1)):
+            acc: dict[str, list[tuple[float, float]]] = {}
+            fails: dict[str, int] = {}
+            for t in range(trials):
+                rng = np.random.default_rng([seed, int(mm * 100), t, mode == "eye_in_hand"])
+                X, Y = rand_T(rng, 0.1), rand_T(rng, 0.5)
+                A = [rand_T(rng, 0.3) for _ in range(15)]
+                B = [invert(X) @ (invert(a) if mode == "eye_in_hand" else a) @ Y for a in A]
+                A = [noisy(rng, a, mm, deg) for a in A]
+                B = [noisy(rng, b, 0.2, 0.05) for b in B]
+                res = calibrate_handeye(A, B, mode, "all")
+                for name, r in res.methods.items():
+                    if r.T is None or r.status != "ok":
+                        fails[name] = fails.get(name, 0) + 1
+                    if r.T is not None:
+                        acc.setdefault(name, []).append(err(r.T, X))
+                acc.setdefault("all (picked)", []).append(err(res.T, X))
+            for name, v in acc.items():
+                a = np.array(v)
+                rows.append({"mode": mode, "robot_noise_mm": mm, "robot_noise_deg": deg, "method": name,
+                             "rot_deg_median": round(float(np.median(a[:, 0])), 4),
+                             "trans_mm_median": round(float(np.median(a[:, 1])), 3),
+                             "failed_or_inconsistent": fails.get(name, 0), "trials": trials})
+    rendered_rows = []
+    if rendered:
+        from cellsight.calib.board import detect_board_pose
+        from cellsight.core.errors import NoDataError
+        from cellsight.sim.scenes.board import simulate_handeye
+
+        for mode in ("eye_in_hand", "eye_to_hand"):
+            s = simulate_handeye(15, mode, seed=seed)
+            A, B = [], []
+            for T, cap in zip(s.T_base_gripper, s.frames):
+                try:
+                    B.append(detect_board_pose(cap.frame.rgb, s.intrinsics, s.spec)[0])
+                    A.append(T)
+                except NoDataError:
+                    pass
+            res = calibrate_handeye(A, B, mode, "all")
+            for name, r in res.methods.items():
+                e = err(r.T, s.X_true) if r.T is not None else (math.nan, math.nan)
+                rendered_rows.append({"mode": mode, "method": name, "picked": name == res.method,
+                                      "rot_deg": round(e[0], 4), "trans_mm": round(e[1], 3), "status": r.status,
+                                      "poses_used": len(A)})
+    return {"synthetic": rows, "rendered": rendered_rows}

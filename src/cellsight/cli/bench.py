@@ -80,3 +80,12 @@ def calibration(
     say(f"6 pairs, sigma 1 mm: kabsch rot {k['rot_deg_median']:.3f} deg, trans {k['trans_mm_median']:.2f} mm; "
         f"check RMS {s['rms_ratio_kabsch_vs_pinv']:.2f} x pinv; RANSAC with 10 % outliers "
         f"{s['ransac_10pct_outliers_ratio']:.2f} x the clean case")
+    say("hand-eye (15 poses), synthetic board poses: mode, robot noise, method -> rot / trans error (median)")
+    for r in s["handeye"]["synthetic"]:
+        say(f"  {r['mode']:11s} {r['robot_noise_mm']:4.2f} mm {r['robot_noise_deg']:4.2f} deg  {r['method']:13s}"
+            f" {r['rot_deg_median']:7.4f} deg {r['trans_mm_median']:7.3f} mm  failed/inconsistent "
+            f"{r['failed_or_inconsistent']}/{r['trials']}")
+    say("hand-eye, rendered ChArUco runs (15 poses):")
+    for r in s["handeye"]["rendered"]:
+        say(f"  {r['mode']:11s} {r['method']:11s}{' *' if r['picked'] else '  '} {r['rot_deg']:7.4f} deg "
+            f"{r['trans_mm']:7.3f} mm ({r['status']}, {r['poses_used']} poses)")
