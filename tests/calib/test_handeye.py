@@ -142,7 +142,8 @@ def test_cli_sim_and_calibrate(tmp_path, capsys):
     truth = json.loads((out / "gt.json").read_text())["T_gripper_camera"]
     rot, trans = _err(np.array(d["T_gripper_camera"]), np.array(truth))
     assert rot < 0.3 and trans < 1.5 and d["poses_used"] == 10
-    assert (tmp_path / "T_easy_handeye.yaml").is_file()
+    assert (tmp_path / "T_easy_handeye.yaml").is_file() and (tmp_path / "T.png").is_file()
+    assert len(d["view_residuals_mm"]) == 10
     # Mismatched pose count: one clear line, exit 3.
     poses = json.loads((out / "poses.json").read_text())
     (out / "poses.json").write_text(json.dumps(poses[:-1]))

@@ -83,13 +83,25 @@ def _split(Ts: list[np.ndarray]) -> tuple[list[np.ndarray], list[np.ndarray]]:
     return [T[:3, :3] for T in Ts], [T[:3, 3].reshape(3, 1) for T in Ts]
 
 
+def board_chain(mode: str, X: np.ndarray, T_base_gripper: list[np.ndarray], T_cam_board: list[np.ndarray]
+                ) -> list[np.ndarray]:
+    """The board pose implied by each view (in the base for eye_in_hand, in the gripper for eye_to_hand)."""
+    if mode == "eye_in_hand":
+        return [A @ X @ B for A, B in zip(T_base_gripper, T_cam_board)]
+    return [invert(A) @ X @ B for A, B in zip(T_base_gripper, T_cam_board)]
+
+
+def view_residuals_mm(mode: str, X: np.ndarray, T_base_gripper: list[np.ndarray], T_cam_board: list[np.ndarray]
+                      ) -> np.ndarray:
+    """Per view: distance (mm) of its implied board origin from the mean over all views."""
+    t = np.array([T[:3, 3] for T in board_chain(mode, X, T_base_gripper, T_cam_board)])
+    return 1000 * np.linalg.norm(t - t.mean(0), axis=1)
+
+
 def consistency(mode: str, X: np.ndarray, T_base_gripper: list[np.ndarray], T_cam_board: list[np.ndarray]
                 ) -> tuple[float, float]:
     """RMS spread (deg, mm) of the board pose that should be constant (see the module docstring)."""
-    if mode == "eye_in_hand":
-        chain = [A @ X @ B for A, B in zip(T_base_gripper, T_cam_board)]
-    else:
-        chain = [invert(A) @ X @ B for A, B in zip(T_base_gripper, T_cam_board)]
+    chain = board_chain(mode, X, T_base_gripper, T_cam_board)
     t = np.array([T[:3, 3] for T in chain])
     rots = Rotation.from_matrix(np.array([T[:3, :3] for T in chain]))
     mean = rots.mean()

@@ -51,8 +51,12 @@ def handeye(
     method: str = typer.Option("all", "--method", help="all | tsai | park | horaud | andreff | daniilidis | shah | li"),
 ) -> None:
     """AX = XB hand-eye calibration from robot poses and ChArUco detections."""
+    import cv2
+    import numpy as np
+
     from cellsight.calib.board import CharucoSpec, detect_board_pose
-    from cellsight.calib.handeye import calibrate_handeye, load_poses
+    from cellsight.calib.handeye import calibrate_handeye, load_poses, view_residuals_mm
+    from cellsight.calib.report import residual_plot
     from cellsight.core.errors import InputError, NoDataError
     from cellsight.core.frame import load_frame
 
@@ -76,7 +80,10 @@ def handeye(
     res = calibrate_handeye(A, B, mode, method)
     data = res.to_json()
     data["poses_used"], data["poses_skipped"] = len(A), skipped
+    per_view = view_residuals_mm(mode, res.T, A, B)
+    data["view_residuals_mm"] = np.round(per_view, 4).tolist()
     write_json(data, out)
+    cv2.imwrite(str(out.with_suffix(".png")), residual_plot(per_view, f"{mode} {res.method}: board-pose spread"))
     yaml_path = out.with_name(out.stem + "_easy_handeye.yaml")
     yaml_path.write_text(res.easy_handeye_yaml())
     say(f"{mode}: {len(A)} poses used" + (f", board not found in {', '.join(skipped)}" if skipped else ""))
