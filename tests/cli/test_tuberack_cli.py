@@ -105,11 +105,20 @@ def test_unknown_method_exits_2(scan, capsys):
     assert rc == 2 and len(lines) == 1 and "nope" in lines[0], out + err
 
 
-def test_learned_method_exits_3_with_one_error_line(scan, tmp_path, capsys):
+def test_learned_method_runs_the_shipped_cnn(scan, tmp_path, capsys):
     r = tmp_path / "r.json"
     rc, out, err = run(capsys, [str(scan / "global"), "--method", "learned", "--out", str(r)])
-    assert rc == 3 and len(error_lines(out, err)) == 1, out + err
-    assert json.loads(r.read_text())["status"] == "error"
+    d = json.loads(r.read_text())
+    assert rc == 0 and d["status"] == "ok" and d["method"] == "learned" and d["rack_pose_camera"] is None, out + err
+
+
+def test_learned_on_rgb_only_without_depth_anything_exits_3(scan, tmp_path, capsys, monkeypatch):
+    monkeypatch.delenv("CELLSIGHT_DEPTH_ANYTHING", raising=False)
+    frame = tmp_path / "rgb_only"
+    shutil.copytree(scan / "global", frame)
+    (frame / "depth.png").unlink()
+    rc, out, err = run(capsys, [str(frame), "--method", "learned"])
+    assert rc == 3 and len(error_lines(out, err)) == 1 and "Depth Anything" in out + err
 
 
 @pytest.mark.parametrize("method", ["auto", "geometric"])

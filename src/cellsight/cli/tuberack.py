@@ -55,8 +55,12 @@ def occupancy(
     if res.status != "ok":
         say(f"{res.status}: {res.message}")
         raise typer.Exit(0 if res.status == "no_rack" else 3)
-    q = res.pose.quality if res.pose else {}
-    say(f"rack {model.name} found (grid correlation {q.get('ecc')}, {res.timing_ms['localize']:.0f} ms + "
-        f"{res.timing_ms['occupancy']:.0f} ms): {int(res.occupancy.sum())}/{res.occupancy.size} slots occupied")
+    n = f"{int(res.occupancy.sum())}/{res.occupancy.size} slots occupied"
+    if res.pose is None:
+        say(f"{res.method} ({res.timing_ms['occupancy']:.0f} ms, no rack pose from this method): {n}")
+    else:
+        q = res.pose.quality
+        say(f"rack {model.name} found (grid correlation {q.get('ecc')}, {res.timing_ms['localize']:.0f} ms + "
+            f"{res.timing_ms['occupancy']:.0f} ms): {n}")
     for r, row in enumerate(res.occupancy):
         say(f"  row {r}  " + " ".join("#" if x else "." for x in row))

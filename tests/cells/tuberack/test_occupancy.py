@@ -253,16 +253,17 @@ def test_unknown_method_is_a_usage_error(d405_scans, rack):
         estimate_occupancy(d405_scans[0].frame, rack, method="nope")
 
 
-def test_learned_method_is_not_available(d405_scans, rack):
+def test_learned_method_reports_itself_without_a_pose(d405_scans, rack):
     res = estimate_occupancy(d405_scans[0].frame, rack, method="learned")
-    assert res.status == "error" and res.message and res.method == "learned"
-    assert not res.occupancy.any() and res.occupancy.shape == rack.shape
+    assert res.method == "learned" and res.occupancy.shape == rack.shape
+    assert res.status == "ok" and res.pose is None  # the shipped CNN (tests/cells/tuberack/test_learned.py)
 
 
-def test_auto_without_depth_is_an_error(d405_scans, rack):
+def test_auto_without_depth_needs_depth_anything(d405_scans, rack, monkeypatch):
+    monkeypatch.delenv("CELLSIGHT_DEPTH_ANYTHING", raising=False)
     f = d405_scans[0].frame
     res = estimate_occupancy(RGBDFrame(f.intrinsics, f.rgb), rack, method="auto")
-    assert res.status == "error" and res.message
+    assert res.status == "error" and "Depth Anything" in res.message
 
 
 def test_geometric_without_depth_is_an_error(d405_scans, rack):

@@ -20,8 +20,6 @@ from cellsight.core.rack import RackModel
 METHODS = ("geometric", "learned", "auto")
 #: Below this share of valid depth pixels the geometric method has too little to work with.
 MIN_VALID_DEPTH = 0.2
-#: Geometric slots at or below this confidence saw neither a cap, tube surface nor an empty floor ("unknown").
-UNKNOWN_CONFIDENCE = 0.5
 #: Environment variable naming a local Depth Anything V2 folder for RGB-only frames.
 DEPTH_MODEL_ENV = "CELLSIGHT_DEPTH_ANYTHING"
 
@@ -68,8 +66,7 @@ def estimate_occupancy(frame: RGBDFrame, rack: RackModel, method: str = "auto",
     """Localise ``rack`` in ``frame`` and decide each slot.
 
     ``method``: geometric (needs depth); learned (the CNN; RGB-only frames through Depth Anything V2 given by
-    ``depth_model``); auto = geometric when the frame has usable depth — with the CNN deciding the slots the geometry
-    could not see (no cap, no tube surface, no empty floor visible) — and learned otherwise.
+    ``depth_model``); auto = geometric when the frame has usable depth, learned otherwise.
 
     >>> result = estimate_occupancy(load_frame("scan/global"), RackModel.standard())  # doctest: +SKIP
     >>> result.occupancy.shape
@@ -83,21 +80,7 @@ def estimate_occupancy(frame: RGBDFrame, rack: RackModel, method: str = "auto",
     if not has_depth:
         return empty_result(rack, "error", "geometric occupancy needs depth (frame has "
                             f"{0 if frame.depth_m is None else round(100 * frame.valid_depth().mean())} % valid)")
-    res = occupancy_geometric(frame, rack, config)
-    if method == "auto" and res.status == "ok" and learned_available():
-        unknown = [s for s in res.slots if not s.occupied and s.confidence <= UNKNOWN_CONFIDENCE]
-        if unknown:
-            from cellsight.cells.tuberack.learned import predict_probabilities
-
-            t0 = time.perf_counter()
-            prob = predict_probabilities(frame.depth_m, rack.rows, rack.cols)
-            for s in unknown:
-                p = float(prob[s.row, s.col])
-                # The CNN's vote, capped below the geometric confidences: nothing in view supports it.
-                s.occupied, s.confidence = p > 0.5, 0.5 + 0.3 * abs(2 * p - 1)
-                res.occupancy[s.row, s.col] = s.occupied
-            res.timing_ms["learned"] = 1000 * (time.perf_counter() - t0)
-        res.method = "auto"
+    res = occupancy_geometric(frame, rack, config)  # result.method names what ran: "geometric"
     return res
 
 
