@@ -23,6 +23,8 @@ class OnnxModel:
         if not p.is_file():
             raise InputError(f"{p}: model file not found (train it with `cellsight train ...`)")
         opts = ort.SessionOptions()
+        # No busy-waiting after a run: spinning threads would steal the cores from the NumPy/OpenCV work around it.
+        opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
         if threads:
             opts.intra_op_num_threads = threads
         try:
