@@ -1,0 +1,65 @@
+"""``cellsight types ...``: inspect and edit the tube-type library (SQLite)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import typer
+
+from cellsight.cli.common import say
+
+app = typer.Typer(help="The tube-type library: list, show, name, merge, delete.", no_args_is_help=True)
+LIB = typer.Option(..., "--library", help="Type library file (SQLite).")
+
+
+def _open(path: Path):
+    from cellsight.recognize.library import TypeLibrary
+
+    return TypeLibrary(path, create=False)
+
+
+@app.command("list")
+def list_types(library: Path = LIB, as_json: bool = typer.Option(False, "--json")) -> None:
+    """Every type with its name, number of observations and spread."""
+    with _open(library) as lib:
+        ts = lib.types()
+    if as_json:
+        typer.echo(json.dumps([t.to_json() for t in ts], indent=1))
+        return
+    if not ts:
+        say(f"{library}: no types yet")
+    for t in ts:
+        say(f"{t.id:4d}  {t.name or '(unnamed)':24s} {t.n_obs:5d} obs  spread {t.spread:.4f}  updated {t.updated_at}")
+
+
+@app.command("show")
+def show(type_id: int = typer.Argument(...), library: Path = LIB) -> None:
+    """One type as JSON (with its prototype)."""
+    with _open(library) as lib:
+        t = lib.get(type_id)
+    typer.echo(json.dumps({**t.to_json(), "prototype": [round(float(x), 6) for x in t.prototype]}, indent=1))
+
+
+@app.command("name")
+def name(type_id: int = typer.Argument(...), new_name: str = typer.Argument(...), library: Path = LIB) -> None:
+    """Give a type a human name, e.g. "EDTA 13x75"."""
+    with _open(library) as lib:
+        t = lib.name(type_id, new_name)
+    say(f"type {t.id} is now {t.name!r}")
+
+
+@app.command("merge")
+def merge(keep: int = typer.Argument(...), other: int = typer.Argument(...), library: Path = LIB) -> None:
+    """Merge type OTHER into KEEP (their observations pool; OTHER is deleted)."""
+    with _open(library) as lib:
+        t = lib.merge(keep, other)
+    say(f"merged {other} into {keep}: {t.n_obs} observations")
+
+
+@app.command("delete")
+def delete(type_id: int = typer.Argument(...), library: Path = LIB) -> None:
+    """Delete a type and its observations."""
+    with _open(library) as lib:
+        lib.delete(type_id)
+    say(f"deleted type {type_id}")
