@@ -1,0 +1,49 @@
+"""View planning and the arm's motion-time model."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from cellsight.cells.tuberack.views import plan_views, raster_plan
+from cellsight.core.rack import RackModel
+from cellsight.sim.robot import MotionModel, SimArm
+
+
+def test_trapezoid_motion_time():
+    m = MotionModel(v_max_m_s=0.25, accel_m_s2=1.0, settle_s=0.25)
+    assert m.move_time(0) == 0
+    assert math.isclose(m.move_time(0.01), 2 * math.sqrt(0.01))  # never reaches v_max (needs 62.5 mm)
+    assert math.isclose(m.move_time(0.5), 0.5 / 0.25 + 0.25)
+    d = 0.0625  # exactly v^2 / a: both formulas agree
+    assert math.isclose(d / 0.25 + 0.25, 2 * math.sqrt(d / 1.0))
+    arm = SimArm(m)
+    arm.move_to([0.1, 0, 0])
+    arm.move_to([0.1, 0.1, 0])
+    assert arm.moves == 2 and math.isclose(arm.elapsed_s, 2 * (m.move_time(0.1) + 0.25))
+
+
+@pytest.mark.parametrize("n", [1, 10, 25, 40, 50])
+def test_plan_covers_every_occupied_slot_within_the_radius(n):
+    rack = RackModel.standard()
+    rng = np.random.default_rng(n)
+    occ = np.zeros(50, bool)
+    occ[rng.choice(50, n, replace=False)] = True
+    occ = occ.reshape(5, 10)
+    plan = plan_views(rack, occ, cover_radius_m=0.022, start_xy=np.zeros(2))
+    covered = [s for c in plan.covers for s in c]
+    assert sorted(covered) == sorted((int(r), int(c)) for r, c in zip(*np.nonzero(occ)))  # each once
+    for centre, slots in zip(plan.centers_rack, plan.covers):
+        for r, c in slots:
+            assert np.linalg.norm(rack.slot_xy(r, c) - centre) <= 0.022 + 1e-9
+    base = raster_plan(rack, occ, start_xy=np.zeros(2))
+    assert len(base.centers_rack) == n and plan.motion_s <= base.motion_s + 1e-9
+    if n == 40:
+        assert plan.motion_s <= 0.5 * base.motion_s  # the issue's target
+
+
+def test_empty_rack_needs_no_views():
+    plan = plan_views(RackModel.standard(), np.zeros((5, 10), bool))
+    assert len(plan.centers_rack) == 0 and plan.motion_s == 0
