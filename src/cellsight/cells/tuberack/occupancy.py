@@ -121,47 +121,16 @@ def occupancy_geometric(frame: RGBDFrame, rack: RackModel, config: OccupancyConf
     xyz = frame.xyz()
     valid = np.isfinite(xyz[..., 2])
     P = transform_points(invert(T_cr), xyz[valid])  # rack frame, z up from the table
-    top, floor = rack.top_height_mm / 1000, rack.base_height_mm / 1000
+    top = rack.top_height_mm / 1000
     R_slot = rack.slot_diameter_mm / 2000
     sx, sy = rack.size_mm[0] / 2000, rack.size_mm[1] / 2000
-    res_m = config.grid_mm / 1000
-    W, H = int(2 * sx / res_m) + 1, int(2 * sy / res_m) + 1
-    ix = ((P[:, 0] + sx) / res_m).astype(np.int64)
-    iy = ((P[:, 1] + sy) / res_m).astype(np.int64)
-    inside = (ix >= 0) & (ix < W) & (iy >= 0) & (iy < H)
-    # The rack's rim (up to size_mm[2], a few mm above the plate) runs along the outer edge: keep out of it.
-    band = config.rim_band_mm / 1000
-    in_grid = (np.abs(P[:, 0]) < sx - band) & (np.abs(P[:, 1]) < sy - band)
-    above = inside & in_grid & (P[:, 2] > top + config.min_height_m)
+    inside = (np.abs(P[:, 0]) < sx) & (np.abs(P[:, 1]) < sy)
+    above = above_plate(P, rack, config)
     below = inside & (P[:, 2] < top - 0.006)
-
-    # Orthographic height map of everything above the plate (last write of the z-sorted points = maximum).
-    hmap = np.zeros((H, W), np.float32)
-    order = np.argsort(P[above, 2])
-    flat = (iy[above] * W + ix[above])[order]
-    hmap.ravel()[flat] = P[above, 2][order]
-    rpx = max(1, round(config.plateau_radius_mm / config.grid_mm))
-    disk = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * rpx + 1, 2 * rpx + 1))
-    hmax = cv2.dilate(hmap, disk)
-    plateau = ((hmap > 0) & (hmap >= hmax - config.cap_plateau_m)).astype(np.uint8)
-    plateau = cv2.morphologyEx(plateau, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
-    caps = _split_plateaus(plateau, hmap, config)
-    caps = [((cx * res_m - sx), (cy * res_m - sy), hz, area) for cx, cy, hz, area in caps]
-
+    caps = cap_candidates(P, rack, config, above)
     slot_xy = rack.slot_xy(*np.meshgrid(np.arange(rack.rows), np.arange(rack.cols), indexing="ij")).reshape(-1, 2)
     n_slots = len(slot_xy)
-    assigned: dict[int, tuple[float, float, float, float]] = {}
-    if caps:
-        C = np.array(caps)
-        d = np.linalg.norm(C[:, None, :2] - slot_xy[None], axis=2)
-        reach = np.array([max_cap_offset_m(rack, h - floor, config.min_tube_diameter_mm) for h in C[:, 2]])
-        reach += config.assign_margin_mm / 1000
-        feasible = d <= reach[:, None]
-        cost = np.where(feasible, d, 1e3)
-        ri, ci = linear_sum_assignment(cost)
-        for i, j in zip(ri, ci):
-            if feasible[i, j]:
-                assigned[int(j)] = tuple(C[i])
+    assigned = assign_caps(caps, rack, config)
 
     # Evidence inside each well: tube surface above the plate near the axis, or the floor of an empty well.
     def counts(mask: np.ndarray, radius: float) -> np.ndarray:
@@ -255,3 +224,54 @@ def _split_plateaus(plateau: np.ndarray, hmap: np.ndarray, config: OccupancyConf
                 continue
             out.append((float(cx[gsel][real].mean()), float(cy[gsel][real].mean()), float(np.median(h[real])), area))
     return out
+
+
+def above_plate(P: np.ndarray, rack: RackModel, config: OccupancyConfig) -> np.ndarray:
+    """Rack-frame points above the plate that can belong to a tube: over the slot grid (the rim along the outer edge,
+    a few mm above the plate, is kept out) and at least ``min_height_m`` above the plate."""
+    sx, sy = rack.size_mm[0] / 2000, rack.size_mm[1] / 2000
+    band = config.rim_band_mm / 1000
+    in_grid = (np.abs(P[:, 0]) < sx - band) & (np.abs(P[:, 1]) < sy - band)
+    return in_grid & (P[:, 2] > rack.top_height_mm / 1000 + config.min_height_m)
+
+
+def cap_candidates(P: np.ndarray, rack: RackModel, config: OccupancyConfig, above: np.ndarray | None = None
+                   ) -> list[tuple[float, float, float, float]]:
+    """Cap tops (x, y, height, area_mm2) in the rack frame from rack-frame points (N, 3): plateaus of the
+    orthographic height map of the points above the plate, touching caps split (see ``_split_plateaus``)."""
+    if above is None:
+        above = above_plate(P, rack, config)
+    sx, sy = rack.size_mm[0] / 2000, rack.size_mm[1] / 2000
+    res_m = config.grid_mm / 1000
+    W, H = int(2 * sx / res_m) + 1, int(2 * sy / res_m) + 1
+    Q = P[above]
+    ix = np.clip(((Q[:, 0] + sx) / res_m).astype(np.int64), 0, W - 1)
+    iy = np.clip(((Q[:, 1] + sy) / res_m).astype(np.int64), 0, H - 1)
+    # Orthographic height map (last write of the z-sorted points = the maximum per cell).
+    hmap = np.zeros((H, W), np.float32)
+    order = np.argsort(Q[:, 2])
+    hmap.ravel()[(iy * W + ix)[order]] = Q[order, 2]
+    rpx = max(1, round(config.plateau_radius_mm / config.grid_mm))
+    disk = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * rpx + 1, 2 * rpx + 1))
+    hmax = cv2.dilate(hmap, disk)
+    plateau = ((hmap > 0) & (hmap >= hmax - config.cap_plateau_m)).astype(np.uint8)
+    plateau = cv2.morphologyEx(plateau, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
+    return [((cx * res_m - sx), (cy * res_m - sy), hz, area) for cx, cy, hz, area in
+            _split_plateaus(plateau, hmap, config)]
+
+
+def assign_caps(caps: list[tuple[float, float, float, float]], rack: RackModel, config: OccupancyConfig,
+                slots: list[int] | None = None) -> dict[int, tuple[float, float, float, float]]:
+    """Optimal cap -> slot assignment (Hungarian) over the feasible pairs only: within the tilt reach of the slot
+    axis at the cap's height. ``slots`` restricts the candidates (row-major indices). Returns {slot index: cap}."""
+    if not caps:
+        return {}
+    all_xy = rack.slot_xy(*np.meshgrid(np.arange(rack.rows), np.arange(rack.cols), indexing="ij")).reshape(-1, 2)
+    idx = np.arange(len(all_xy)) if slots is None else np.asarray(slots, np.int64)
+    C = np.array(caps)
+    d = np.linalg.norm(C[:, None, :2] - all_xy[idx][None], axis=2)
+    floor = rack.base_height_mm / 1000
+    reach = np.array([max_cap_offset_m(rack, h - floor, config.min_tube_diameter_mm) for h in C[:, 2]])
+    feasible = d <= reach[:, None] + config.assign_margin_mm / 1000
+    ri, ci = linear_sum_assignment(np.where(feasible, d, 1e3))
+    return {int(idx[j]): tuple(C[i]) for i, j in zip(ri, ci) if feasible[i, j]}
