@@ -1,0 +1,87 @@
+"""Cap extraction in local views against the simulator's ground truth."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from cellsight.cells.tuberack import localize_rack
+from cellsight.cells.tuberack.caps import extract_caps
+from cellsight.core.errors import InputError
+from cellsight.core.frame import RGBDFrame, load_frame
+from cellsight.core.rack import RackModel
+from cellsight.sim.scenes.tuberack import TubeRackConfig, write_tuberack_scan
+
+
+@pytest.fixture(scope="module")
+def scans(tmp_path_factory):
+    root = tmp_path_factory.mktemp("caps")
+    cfg = TubeRackConfig(tubes=(12, 16), types=(3, 4))
+    return [write_tuberack_scan(root / f"s{i}", 777, i, cfg, local_views=True) for i in range(2)]
+
+
+def _pose(scan, rack):
+    g = load_frame(scan / "global")
+    pose = localize_rack(g, rack)
+    assert pose.ok
+    return g.T_world_camera @ pose.T_camera_rack
+
+
+def test_caps_match_ground_truth(scans):
+    rack = RackModel.standard()
+    found = total = 0
+    centre_err, diam_err, height_err = [], [], []
+    for scan in scans:
+        gt = json.loads((scan / "gt.json").read_text())
+        T_wr = _pose(scan, rack)
+        for view in sorted((scan / "local").iterdir()):
+            r, c = map(int, view.name[1:].split("_c"))
+            caps = extract_caps(load_frame(view), rack, T_wr, [(r, c)])
+            total += 1
+            if not caps:
+                continue
+            cap = caps[0]
+            assert (cap.row, cap.col) == (r, c)
+            e = 1000 * np.linalg.norm(cap.center_world_m - np.array(gt["cap_center_world_m"][r][c]))
+            found += e < 2.0
+            centre_err.append(e)
+            diam_err.append(cap.diameter_mm - gt["cap_diameter_mm"][r][c])
+            height_err.append(cap.height_above_rack_mm - (1000 * gt["cap_center_world_m"][r][c][2] - 52.0))
+            assert cap.mask.any() and cap.mask.shape == load_frame(view).shape
+            x0, y0, x1, y1 = cap.box_xyxy
+            assert 0 <= x0 < x1 <= 640 and 0 <= y0 < y1 <= 480
+            u, v = cap.center_px
+            assert x0 - 5 <= u <= x1 + 5 and y0 - 5 <= v <= y1 + 5
+    # Measured 26/28 here (106/107 on another set): the misses are a near-black cap (no stereo depth at all) and
+    # a cap half hidden by a neighbour. A broken extractor finds far fewer.
+    assert found / total >= 0.9, (found, total)
+    assert np.median(centre_err) < 1.0
+    assert np.percentile(np.abs(diam_err), 90) < 1.5  # measured: -0.9 .. -0.4 mm
+    assert np.percentile(np.abs(height_err), 90) < 1.5
+
+
+def test_a_neighbour_cap_is_not_taken_for_an_empty_slot(scans):
+    rack = RackModel.standard()
+    scan = scans[0]
+    gt = json.loads((scan / "gt.json").read_text())
+    occ = np.array(gt["occupancy"], bool)
+    T_wr = _pose(scan, rack)
+    # A local view above an occupied slot also sees its neighbours: ask for an empty neighbour.
+    for view in sorted((scan / "local").iterdir()):
+        r, c = map(int, view.name[1:].split("_c"))
+        for dr, dc in ((0, 1), (0, -1), (1, 0), (-1, 0)):
+            rr, cc = r + dr, c + dc
+            if 0 <= rr < 5 and 0 <= cc < 10 and not occ[rr, cc]:
+                assert extract_caps(load_frame(view), rack, T_wr, [(rr, cc)]) == []
+                return
+    pytest.skip("no empty neighbour in this scan")
+
+
+def test_frames_without_depth_or_pose_are_rejected(scans):
+    f = load_frame(scans[0] / "global")
+    with pytest.raises(InputError):
+        extract_caps(RGBDFrame(f.intrinsics, f.rgb), RackModel.standard(), np.eye(4))
+    with pytest.raises(InputError):
+        extract_caps(RGBDFrame(f.intrinsics, f.rgb, f.depth_m), RackModel.standard(), np.eye(4))
