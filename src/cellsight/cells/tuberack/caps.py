@@ -48,13 +48,15 @@ class Cap:
     mask: np.ndarray
     box_xyxy: tuple[int, int, int, int]
     n_points: int
+    relief_mm: float = 0.0  # highest surface above the median top surface (a raised centre)
 
     def to_json(self) -> dict[str, Any]:
         return {"row": self.row, "col": self.col, "center_px": np.round(self.center_px, 2).tolist(),
                 "center_camera_m": np.round(self.center_camera_m, 5).tolist(),
                 "center_world_m": np.round(self.center_world_m, 5).tolist(),
                 "diameter_mm": round(self.diameter_mm, 2), "height_above_rack_mm": round(self.height_above_rack_mm, 2),
-                "tilt_deg": round(self.tilt_deg, 2), "box_xyxy": list(self.box_xyxy), "n_points": self.n_points}
+                "tilt_deg": round(self.tilt_deg, 2), "box_xyxy": list(self.box_xyxy), "n_points": self.n_points,
+                "relief_mm": round(self.relief_mm, 2)}
 
 
 def extract_caps(frame: RGBDFrame, rack: RackModel, T_world_rack: np.ndarray,
@@ -113,6 +115,7 @@ def extract_caps(frame: RGBDFrame, rack: RackModel, T_world_rack: np.ndarray,
         mask[vy[ii], vx[ii]] = True
         ys, xs = vy[ii], vx[ii]
         box = (int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1)
+        relief = 1000 * (level - float(np.median(h)))
         out.append(Cap(r, c, uv[0], p_cam, transform_points(np.asarray(T_world_rack, float), p_rack[None])[0],
-                       2000 * radius, 1000 * (hz - top), tilt, mask, box, int(len(Q))))
+                       2000 * radius, 1000 * (p_rack[2] - top), tilt, mask, box, int(len(Q)), relief))
     return out

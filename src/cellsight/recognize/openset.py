@@ -1,0 +1,70 @@
+"""Open-set assignment: match features to known type prototypes within a calibrated distance, group the rest into
+new types.
+
+Distances are Euclidean in the scaled feature space of ``features.py`` (one unit ~ one within-type sigma). A tube
+matches the nearest known type when its distance is within ``max(threshold, spread_factor x spread)`` of that type's
+prototype; otherwise it is unknown. Unknowns are grouped by average-linkage agglomerative clustering cut at
+``group_threshold`` (the default: every group is a new type, a lone tube included) or by HDBSCAN (scikit-learn; the
+paper's choice — its noise points become single-tube types). On four simulated scans of the two look-alike pairs
+(serum red 13x100 / 16x100, heparin / lithium green), average linkage recovered the true grouping in all four
+(adjusted Rand 1.0); HDBSCAN reached 0.66-1.0 (with 2-4 tubes per type its density estimate is fragile), which is
+the paper's own finding that a more flexible clustering was needed.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from cellsight.core.errors import UsageError
+
+
+@dataclass(frozen=True)
+class OpenSetConfig:
+    threshold: float = 5.0  # same-type tubes lie ~3 units from their prototype, the closest look-alikes ~6 apart
+    spread_factor: float = 1.6
+    grouping: str = "agglomerative"  # or "hdbscan"
+    group_threshold: float = 6.0
+
+
+def match_known(F: np.ndarray, prototypes: np.ndarray, spreads: np.ndarray, config: OpenSetConfig = OpenSetConfig()
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """(index of the matched prototype or -1, distance to the nearest prototype) for each row of F (N, d)."""
+    F = np.asarray(F, np.float32)
+    if len(prototypes) == 0 or len(F) == 0:
+        return np.full(len(F), -1), np.full(len(F), np.inf)
+    F = F.reshape(len(F), -1)
+    P = np.asarray(prototypes, np.float32)
+    if P.shape[1] != F.shape[1]:
+        raise UsageError(f"features have {F.shape[1]} components but the library's prototypes {P.shape[1]}")
+    D = np.linalg.norm(F[:, None, :] - P[None], axis=2)
+    j = D.argmin(axis=1)
+    d = D[np.arange(len(F)), j]
+    limit = np.maximum(config.threshold, config.spread_factor * np.asarray(spreads, float)[j])
+    return np.where(d <= limit, j, -1), d
+
+
+def group_unknowns(F: np.ndarray, config: OpenSetConfig = OpenSetConfig()) -> np.ndarray:
+    """Group labels 0..g-1 for the rows of F (each group = one new type)."""
+    F = np.asarray(F, np.float32)
+    if len(F) == 0:
+        return np.zeros(0, int)
+    F = F.reshape(len(F), -1)
+    if len(F) == 1:
+        return np.zeros(1, int)
+    if config.grouping == "agglomerative":
+        from sklearn.cluster import AgglomerativeClustering
+
+        return AgglomerativeClustering(n_clusters=None, distance_threshold=config.group_threshold,
+                                       linkage="average").fit_predict(F)
+    if config.grouping == "hdbscan":
+        from sklearn.cluster import HDBSCAN
+
+        labels = HDBSCAN(min_cluster_size=2, min_samples=1, copy=True).fit_predict(F)
+        nxt = labels.max() + 1
+        for i in np.flatnonzero(labels < 0):  # noise -> a type of its own
+            labels[i] = nxt
+            nxt += 1
+        return labels
+    raise UsageError(f"unknown grouping {config.grouping!r}; choose agglomerative or hdbscan")

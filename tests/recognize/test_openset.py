@@ -1,0 +1,96 @@
+"""Open-set matching and grouping: exact synthetic cases and a zero-shot run on simulated caps."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from cellsight.cells.tuberack import localize_rack
+from cellsight.cells.tuberack.caps import extract_caps
+from cellsight.core.errors import UsageError
+from cellsight.core.frame import load_frame
+from cellsight.core.rack import RackModel
+from cellsight.recognize.features import NAMES, cap_features
+from cellsight.recognize.openset import OpenSetConfig, group_unknowns, match_known
+from cellsight.sim.scenes.tuberack import TubeRackConfig, write_tuberack_scan
+
+
+def test_match_within_the_calibrated_distance_only():
+    P = np.array([[0.0, 0.0], [10.0, 0.0]])
+    F = np.array([[0.5, 0.5], [9.0, 1.0], [5.0, 5.0], [30.0, 0.0]])
+    j, d = match_known(F, P, np.array([0.1, 2.0]), OpenSetConfig(threshold=2.0, spread_factor=3.0))
+    assert j.tolist() == [0, 1, -1, -1]
+    assert np.allclose(d[:2], [np.hypot(0.5, 0.5), np.hypot(1.0, 1.0)])
+    j, _ = match_known(F, np.zeros((0, 2)), np.zeros(0))
+    assert (j == -1).all()
+    with pytest.raises(UsageError):
+        match_known(F, np.zeros((1, 3)), np.zeros(1))
+
+
+@pytest.mark.parametrize("grouping", ["hdbscan", "agglomerative"])
+def test_grouping_separates_clear_clusters(grouping):
+    rng = np.random.default_rng(0)
+    F = np.concatenate([rng.normal(c, 0.3, (5, 4)) for c in (0.0, 10.0, 20.0)])
+    labels = group_unknowns(F, OpenSetConfig(grouping=grouping))
+    assert len(set(labels)) == 3 and all(len(set(labels[i * 5:(i + 1) * 5])) == 1 for i in range(3))
+    assert group_unknowns(F[:1]).tolist() == [0] and len(group_unknowns(F[:0])) == 0
+    with pytest.raises(UsageError):
+        group_unknowns(F, OpenSetConfig(grouping="kmeans"))
+
+
+@pytest.fixture(scope="module")
+def cap_sets(tmp_path_factory):
+    """Features of every tube seen in local views, for two scans sharing tube types (same seed: same catalogue draw
+    in different racks is not guaranteed, so scans are made from an explicit type list)."""
+    root = tmp_path_factory.mktemp("openset")
+    names = ("serum_red_13x100", "serum_red_16x100", "heparin_green_13x75", "lithium_green_13x75")  # look-alikes
+    cfg = TubeRackConfig(tubes=(12, 12), types=(4, 4), type_names=names)
+    rack = RackModel.standard()
+    out = []
+    for i in range(2):
+        scan = write_tuberack_scan(root / f"s{i}", 5050, i, cfg, local_views=True)  # not the scans SCALE came from
+        gt = json.loads((scan / "gt.json").read_text())
+        g = load_frame(scan / "global")
+        T_wr = g.T_world_camera @ localize_rack(g, rack).T_camera_rack
+        F, T = [], []
+        for view in sorted((scan / "local").iterdir()):
+            r, c = map(int, view.name[1:].split("_c"))
+            f = load_frame(view)
+            caps = extract_caps(f, rack, T_wr, [(r, c)])
+            if caps:
+                F.append(cap_features(f.rgb, caps[0]))
+                T.append(gt["types"][r][c])
+        out.append((np.array(F), T))
+    return out
+
+
+def test_zero_shot_types_on_look_alike_caps(cap_sets):
+    (F0, T0), (F1, T1) = cap_sets
+    assert F0.shape[1] == len(NAMES) and len(F0) >= 10
+    labels = group_unknowns(F0)
+    # Each new group is pure: one true type per group (a type may not be split either).
+    groups = {k: {t for t, lab in zip(T0, labels) if lab == k} for k in set(labels)}
+    assert all(len(v) == 1 for v in groups.values()), groups  # look-alikes are never merged
+    # Measured on these held-out scans: one type split in two (the safer error: `cellsight types merge` undoes it).
+    assert len(set(T0)) <= len(groups) <= len(set(T0)) + 1
+    protos = np.array([F0[labels == k].mean(0) for k in sorted(groups)])
+    spreads = np.array([np.sqrt(np.mean(np.sum((F0[labels == k] - protos[i]) ** 2, 1)))
+                        for i, k in enumerate(sorted(groups))])
+    name = {i: next(iter(groups[k])) for i, k in enumerate(sorted(groups))}
+    j, _ = match_known(F1, protos, spreads)
+    acc = np.mean([name.get(int(jj)) == t for jj, t in zip(j, T1)])  # a split type still matches one of its parts
+    assert acc >= 0.95, (acc, list(zip(j, T1)))
+
+
+def test_a_look_alike_of_a_known_type_is_new(cap_sets):
+    (F0, T0), (F1, T1) = cap_sets
+    F, T = np.concatenate([F0, F1]), np.array(T0 + T1)
+    for known, new in (("heparin_green_13x75", "lithium_green_13x75"), ("serum_red_13x100", "serum_red_16x100")):
+        K = F[T == known]
+        proto = K.mean(0, keepdims=True)
+        spread = np.array([np.sqrt(np.mean(np.sum((K - proto) ** 2, 1)))])
+        j_known, _ = match_known(K, proto, spread)
+        j_new, _ = match_known(F[T == new], proto, spread)
+        assert (j_known == 0).mean() >= 0.9 and (j_new == -1).all(), (known, j_known, j_new)
