@@ -64,3 +64,48 @@ def occupancy(
             f"{res.timing_ms['occupancy']:.0f} ms): {n}")
     for r, row in enumerate(res.occupancy):
         say(f"  row {r}  " + " ".join("#" if x else "." for x in row))
+
+
+@app.command("analyze")
+def analyze(
+    scan: Path = typer.Argument(..., help="Scan folder (global/ + local/<name>/) or a single frame folder."),
+    rack: Path | None = typer.Option(None, "--rack", help="rack.yaml (default: the scan's, else the standard 5x10)."),
+    library: Path | None = typer.Option(None, "--library", help="Type library (SQLite); created when missing."),
+    out: Path | None = typer.Option(None, "--out", help="Write the result JSON here."),
+    scan_id: str | None = typer.Option(None, "--scan-id", help="Id stored with the observations (default: path)."),
+) -> None:
+    """Occupancy, cap measurements and tube types (zero-shot, growing the library)."""
+    import open3d  # noqa: F401  (timings below are the algorithm's, not the import's)
+
+    from cellsight.cells.tuberack.analyze import analyze_scan
+    from cellsight.core.rack import RackModel
+    from cellsight.recognize.library import TypeLibrary
+
+    rack_path = find_rack_yaml(scan if (scan / "global").is_dir() else scan, rack)
+    if rack_path is None and (scan / "rack.yaml").is_file():
+        rack_path = scan / "rack.yaml"
+    model = RackModel.from_yaml(rack_path) if rack_path else RackModel.standard()
+    lib = TypeLibrary(library) if library else None
+    try:
+        res = analyze_scan(scan, model, lib, scan_id)
+    finally:
+        if lib is not None:
+            lib.close()
+    write_json(res, out)
+    if res["status"] != "ok":
+        say(f"{res['status']}: {res['message']}")
+        raise typer.Exit(0 if res["status"] == "no_rack" else 3)
+    occupied = [s for s in res["slots"] if s["occupied"]]
+    new = sorted({s["type_id"] for s in occupied if s.get("new_type")})
+    n_types = len({s.get("type_id") for s in occupied if s.get("type_id") is not None})
+    source = f"{res['local_views']} local views" if res["local_views"] else "the global view"
+    say(f"{len(occupied)} tubes, {res['caps_found']} caps measured from {source}"
+        + (f"; {n_types} types" if lib is not None else "") + (f", new type ids {new}" if new else "")
+        + f" ({res['timing_ms']['total']:.0f} ms)")
+    for r in range(res["rows"]):
+        row = {s["col"]: s for s in res["slots"] if s["row"] == r}
+        cells = []
+        for c in range(res["cols"]):
+            s = row[c]
+            cells.append(" ." if not s["occupied"] else f"{s['type_id']:2d}" if s.get("type_id") is not None else " #")
+        say(f"  row {r} " + " ".join(cells))

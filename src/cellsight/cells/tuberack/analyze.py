@@ -1,0 +1,123 @@
+"""``analyze_scan``: occupancy from the global view, caps from the local views (or the global view when a scan has
+none), features, open-set recognition against the type library, and one library transaction per scan."""
+
+from __future__ import annotations
+
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from cellsight.cells.tuberack.caps import Cap, CapConfig, extract_caps
+from cellsight.cells.tuberack.pipeline import estimate_occupancy
+from cellsight.core.errors import InputError
+from cellsight.core.frame import RGBDFrame, load_frame
+from cellsight.core.geometry import project_points, transform_points
+from cellsight.core.rack import RackModel
+from cellsight.core.transforms import invert
+from cellsight.recognize.features import cap_features
+from cellsight.recognize.library import Observation, TypeLibrary
+from cellsight.recognize.openset import OpenSetConfig, group_unknowns, match_known
+
+
+@dataclass(frozen=True)
+class AnalyzeConfig:
+    method: str = "auto"
+    caps: CapConfig = field(default_factory=CapConfig)
+    openset: OpenSetConfig = field(default_factory=OpenSetConfig)
+
+
+def load_scan(path: str | os.PathLike[str]) -> tuple[RGBDFrame, list[tuple[str, RGBDFrame]]]:
+    """A scan folder (global/ + local/<name>/) or a single frame folder: (global frame, [(name, local frame)])."""
+    p = Path(path)
+    if (p / "global").is_dir():
+        local = p / "local"
+        views = [(d.name, load_frame(d)) for d in sorted(local.iterdir())] if local.is_dir() else []
+        return load_frame(p / "global"), views
+    return load_frame(p), []
+
+
+def _best_views(slots: list[tuple[int, int]], views: list[tuple[str, RGBDFrame]], rack: RackModel,
+                T_world_rack: np.ndarray) -> dict[str, list[tuple[int, int]]]:
+    """Each slot goes to the local view that sees its axis closest to the image centre (and inside the image)."""
+    out: dict[str, list[tuple[int, int]]] = {}
+    for r, c in slots:
+        p_w = transform_points(T_world_rack, rack.slot_centers()[r, c][None])
+        best, best_d = None, np.inf
+        for name, f in views:
+            if f.T_world_camera is None:
+                continue
+            uv, z = project_points(transform_points(invert(f.T_world_camera), p_w), f.intrinsics)
+            u, v = uv[0]
+            K = f.intrinsics
+            if z[0] > 0 and 0 <= u < K.width and 0 <= v < K.height:
+                d = float(np.hypot(u - K.cx, v - K.cy))
+                if d < best_d:
+                    best, best_d = name, d
+        if best is not None:
+            out.setdefault(best, []).append((r, c))
+    return out
+
+
+def analyze_scan(path: str | os.PathLike[str], rack: RackModel, library: TypeLibrary | None = None,
+                 scan_id: str | None = None, config: AnalyzeConfig = AnalyzeConfig()) -> dict[str, Any]:
+    """Occupancy + cap measurements + tube types for a scan; updates ``library`` (one transaction) when given."""
+    t0 = time.perf_counter()
+    g, views = load_scan(path)
+    occ = estimate_occupancy(g, rack, config.method)
+    result = occ.to_json()
+    if occ.status != "ok" or occ.pose is None:
+        return result
+    T_world_cam = g.T_world_camera if g.T_world_camera is not None else np.eye(4)
+    T_world_rack = T_world_cam @ occ.pose.T_camera_rack
+    slots = [(s.row, s.col) for s in occ.slots if s.occupied]
+    caps: dict[tuple[int, int], tuple[Cap, np.ndarray]] = {}
+    frames = dict(views)
+    assignment = _best_views(slots, views, rack, T_world_rack) if views else {}
+    remaining = [s for s in slots if not any(s in v for v in assignment.values())]
+    jobs = [(frames[name], sl) for name, sl in assignment.items()]
+    if remaining:  # no local view for these slots: measure them in the global view
+        g_posed = g if g.T_world_camera is not None else RGBDFrame(g.intrinsics, g.rgb, g.depth_m, T_world_cam)
+        jobs.append((g_posed, remaining))
+    t1 = time.perf_counter()
+    for f, sl in jobs:
+        for cap in extract_caps(f, rack, T_world_rack, sl, config.caps):
+            if f.rgb is None:
+                raise InputError("type recognition needs rgb.png in the views")
+            caps[(cap.row, cap.col)] = (cap, cap_features(f.rgb, cap))
+    t2 = time.perf_counter()
+    keys = sorted(caps)
+    F = np.array([caps[k][1] for k in keys], np.float32).reshape(len(keys), -1)
+    ids: dict[tuple[int, int], int | None] = {k: None for k in keys}
+    new_ids: set[int] = set()
+    if library is not None and keys:
+        known = [t for t in library.types() if t.prototype.size == F.shape[1]]
+        j, _ = match_known(F, np.array([t.prototype for t in known]).reshape(len(known), F.shape[1]),
+                           np.array([t.spread for t in known]), config.openset)
+        unknown = np.flatnonzero(j < 0)
+        groups = group_unknowns(F[unknown], config.openset) if len(unknown) else np.zeros(0, int)
+        gmap = dict(zip(unknown.tolist(), groups.tolist()))
+        obs = [Observation(k[0], k[1], F[i], type_id=known[j[i]].id if j[i] >= 0 else None, group=gmap.get(i, -1))
+               for i, k in enumerate(keys)]
+        before = {t.id for t in library.types()}
+        ids = dict(library.record_scan(scan_id or str(Path(path).resolve()), obs))
+        new_ids = set(ids.values()) - before
+    names = {t.id: t.name for t in library.types()} if library is not None else {}
+    for s in result["slots"]:
+        k = (s["row"], s["col"])
+        if k in caps:
+            cap = caps[k][0]
+            s["cap_diameter_mm"] = round(cap.diameter_mm, 2)
+            s["cap_height_above_rack_mm"] = round(cap.height_above_rack_mm, 2)
+            s["cap_center_world_m"] = np.round(cap.center_world_m, 5).tolist()
+            s["type_id"] = ids.get(k)
+            s["type_name"] = names.get(ids.get(k)) if ids.get(k) is not None else None
+            s["new_type"] = ids.get(k) in new_ids
+    result["timing_ms"]["caps"] = round(1000 * (t2 - t1), 2)
+    result["timing_ms"]["total"] = round(1000 * (time.perf_counter() - t0), 2)
+    result["local_views"] = len(views)
+    result["caps_found"] = len(caps)
+    return result
