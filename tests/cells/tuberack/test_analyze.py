@@ -20,8 +20,10 @@ B = A + ("citrate_blue_13x75",)
 @pytest.fixture(scope="module")
 def scans(tmp_path_factory):
     root = tmp_path_factory.mktemp("analyze")
-    a = write_tuberack_scan(root / "a", 6060, 0, TubeRackConfig(tubes=(12, 12), types=(2, 2), type_names=A), local_views=True)
-    b = write_tuberack_scan(root / "b", 6060, 1, TubeRackConfig(tubes=(14, 14), types=(3, 3), type_names=B), local_views=True)
+    ca = TubeRackConfig(tubes=(12, 12), types=(2, 2), type_names=A)
+    cb = TubeRackConfig(tubes=(14, 14), types=(3, 3), type_names=B)
+    a = write_tuberack_scan(root / "a", 6060, 0, ca, local_views=True)
+    b = write_tuberack_scan(root / "b", 6060, 1, cb, local_views=True)
     return a, b
 
 
