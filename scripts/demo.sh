@@ -32,5 +32,17 @@ print(f"slots wrong: {wrong} of {len(occ) * len(occ[0])}; localisation + occupan
       f"{res['timing_ms']['localize'] + res['timing_ms']['occupancy']:.0f} ms")
 PY
 echo
+echo "== 6. Zero-shot tube types: a rack of 2 types into a fresh library, then a rack that adds a third"
+rm -f "$OUT/types.sqlite"
+$CS -q sim tuberack --n 1 --seed 11 --tubes 12:12 --types 2:2 --type-names edta_lavender_13x75,urine_yellow_16x75 \
+    --local-views --out "$OUT/types_a"
+$CS -q sim tuberack --n 1 --seed 12 --tubes 14:14 --types 3:3 \
+    --type-names edta_lavender_13x75,urine_yellow_16x75,citrate_blue_13x75 --local-views --out "$OUT/types_b"
+$CS tuberack analyze "$OUT/types_a/scene_00000" --library "$OUT/types.sqlite" --out "$OUT/types_a.json"
+$CS tuberack analyze "$OUT/types_b/scene_00000" --library "$OUT/types.sqlite" --out "$OUT/types_b.json"
+$CS types list --library "$OUT/types.sqlite"
+echo "(work in progress, issue #5: across racks the lighting shifts cap colours, so a known type can come back as"
+echo " a new id; 'cellsight types merge A B' joins them)"
+echo
 echo "Demo finished: look at $OUT/occupancy.png (fitted grid, green = occupied) and $SCAN/global/rgb.png;"
 echo "'.venv/bin/cellsight --help' lists every command."
