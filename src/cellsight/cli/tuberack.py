@@ -109,3 +109,27 @@ def analyze(
             s = row[c]
             cells.append(" ." if not s["occupied"] else f"{s['type_id']:2d}" if s.get("type_id") is not None else " #")
         say(f"  row {r} " + " ".join(cells))
+
+
+@app.command("scan")
+def scan(
+    out: Path = typer.Option(..., "--out", help="Scan folder to write."),
+    sim: bool = typer.Option(False, "--sim", help="Run the loop in the simulator (the only backend so far)."),
+    seed: int = typer.Option(0, "--seed"),
+    index: int = typer.Option(0, "--index", min=0),
+    tubes: str = typer.Option("10:50", "--tubes", help="Tubes in the simulated rack, N or MIN:MAX."),
+    types: str = typer.Option("1:4", "--types", help="Tube types, N or MIN:MAX."),
+    planner: str = typer.Option("planned", "--planner", help="planned (few views, short tour) | raster (per slot)"),
+) -> None:
+    """Active scan: global view, occupancy, view planning, in-hand views; writes a scan folder + motion time."""
+    from cellsight.cells.tuberack.active import simulated_scan
+    from cellsight.cli.sim import parse_range
+    from cellsight.core.errors import UsageError
+    from cellsight.sim.scenes.tuberack import TubeRackConfig
+
+    if not sim:
+        raise UsageError("only the simulated scan exists so far: pass --sim (real robots: see docs/tuberack.md)")
+    cfg = TubeRackConfig(tubes=parse_range(tubes, "tubes", 0, 50), types=parse_range(types, "types", 1))
+    s = simulated_scan(out, seed, index, cfg, planner=planner)
+    say(f"{planner} scan: {s['views']} local views, robot motion {s['motion_s']:.1f} s "
+        f"(global view: {s['status']}); wrote {out}")

@@ -212,6 +212,15 @@ class TubeRackScene:
         T = self._down_camera(xy, height_m or self.config.local_height_m, rng)
         return View(f"local/r{row}_c{col}", self.intrinsics, T)
 
+    def view_at(self, xy_rack: np.ndarray, name: str, key: int, T_world_rack_estimate: np.ndarray | None = None,
+                height_m: float | None = None) -> View:
+        """In-hand camera above an arbitrary rack-frame point (e.g. a planned view between slots); ``key`` picks
+        its positioning-noise stream."""
+        T_est = np.eye(4) if T_world_rack_estimate is None else np.asarray(T_world_rack_estimate, float)
+        xy = (T_est @ np.array([xy_rack[0], xy_rack[1], 0.0, 1.0]))[:2]
+        rng = _rng(self.seed, self.index, _LOCAL_VIEW, 1000 + key)
+        return View(name, self.intrinsics, self._down_camera(xy, height_m or self.config.local_height_m, rng))
+
     def occupancy(self) -> np.ndarray:
         occ = np.zeros(self.rack.shape, bool)
         for t in self.tubes:
