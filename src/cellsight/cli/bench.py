@@ -89,3 +89,22 @@ def calibration(
     for r in s["handeye"]["rendered"]:
         say(f"  {r['mode']:11s} {r['method']:11s}{' *' if r['picked'] else '  '} {r['rot_deg']:7.4f} deg "
             f"{r['trans_mm']:7.3f} mm ({r['status']}, {r['poses_used']} poses)")
+
+
+@app.command("tuberack-extraction")
+def tuberack_extraction(
+    out: Path = typer.Option(Path("bench_out/tuberack-extraction"), "--out", help="Folder for summary.json."),
+    quick: bool = typer.Option(False, "--quick", help="1 scene per cell instead of 5."),
+    n: int = typer.Option(5, "--n", min=1, help="Scenes per cell."),
+) -> None:
+    """Table II: cap-extraction success, robot motion and extraction time vs tube count; raster vs planned."""
+    from cellsight.bench.tuberack_extraction import run
+    from cellsight.cli.common import progress
+
+    s = run(1 if quick else n, progress=progress)
+    write_json(s, out / "summary.json")
+    say("tubes planner  views  motion (s)  success   extraction ms/tube")
+    for r in s["rows"]:
+        say(f"{r['tubes']:5d} {r['planner']:8s} {r['views_mean']:5.1f} {r['motion_s_mean']:9.2f}  "
+            f"{r['success']:.4f}   {r['extraction_ms_per_tube_median']:.1f}")
+    say(f"success (planned) {s['success']:.4f}; motion at 40 tubes: planned / raster = {s['motion_ratio_40']}")
