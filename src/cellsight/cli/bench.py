@@ -108,3 +108,22 @@ def tuberack_extraction(
         say(f"{r['tubes']:5d} {r['planner']:8s} {r['views_mean']:5.1f} {r['motion_s_mean']:9.2f}  "
             f"{r['success']:.4f}   {r['extraction_ms_per_tube_median']:.1f}")
     say(f"success (planned) {s['success']:.4f}; motion at 40 tubes: planned / raster = {s['motion_ratio_40']}")
+
+
+@app.command("tuberack-types")
+def tuberack_types(
+    out: Path = typer.Option(Path("bench_out/tuberack-types"), "--out", help="Folder for summary.json."),
+    quick: bool = typer.Option(False, "--quick", help="1 repetition per cell instead of 2."),
+    reps: int = typer.Option(2, "--reps", min=1),
+) -> None:
+    """Table III: matching and new-type accuracy with 2/3/4 known types x 10/20/30 tubes, look-alikes included."""
+    from cellsight.bench.tuberack_types import run
+    from cellsight.cli.common import progress
+
+    s = run(1 if quick else reps, progress=progress)
+    write_json(s, out / "summary.json")
+    say("known types  tubes  matching  new-type   (paper, 4 known: matching 86.7 %, new-type 58.8 %)")
+    for r in s["rows"]:
+        say(f"{r['known_types']:11d} {r['tubes']:6d}  {r['matching_accuracy']:8.3f}  {r['new_type_accuracy']:8.3f}")
+    say(f"mean matching {s['matching_accuracy']:.3f}, mean new-type {s['new_type_accuracy']:.3f}; worst cell "
+        f"{s['worst_cell']}")

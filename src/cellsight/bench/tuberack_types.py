@@ -1,0 +1,87 @@
+"""``cellsight bench tuberack-types``: the tube-rack paper's Table III protocol on simulated racks.
+
+For 2 / 3 / 4 known types x 10 / 20 / 30 tubes: a first rack builds a fresh library zero-shot; a second rack of the
+same types measures the matching accuracy (a tube is right when it gets the library type made from its true type);
+racks with +1 and +2 new types — the look-alikes of known ones: serum_red_16x100 of serum_red_13x100,
+lithium_green of heparin_green — measure the new-type accuracy (a new tube is right when it gets a type id that
+did not exist before that rack).
+"""
+
+from __future__ import annotations
+
+import json
+import tempfile
+import time
+from collections import Counter
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+EVAL_SEED = 930_000
+KNOWN = ("serum_red_13x100", "heparin_green_13x75", "urine_yellow_16x75", "edta_lavender_13x75")
+NEW = ("serum_red_16x100", "lithium_green_13x75")
+
+
+def _run_scan(out: Path, index: int, names: tuple[str, ...], n: int, lib: Any) -> tuple[dict, dict]:
+    from cellsight.cells.tuberack.active import simulated_scan
+    from cellsight.cells.tuberack.analyze import analyze_scan
+    from cellsight.core.rack import RackModel
+    from cellsight.sim.scenes.tuberack import TubeRackConfig
+
+    cfg = TubeRackConfig(tubes=(n, n), types=(len(names), len(names)), type_names=names)
+    simulated_scan(out, EVAL_SEED, index, cfg)
+    res = analyze_scan(out, RackModel.standard(), lib, scan_id=f"{out.name}")
+    gt = json.loads((out / "gt.json").read_text())
+    return res, gt
+
+
+def run(reps: int = 2, progress: Any = None) -> dict[str, Any]:
+    from cellsight.recognize.library import TypeLibrary
+
+    cells = [(k, n, r) for k in (2, 3, 4) for n in (10, 20, 30) for r in range(reps)]
+    acc: dict[tuple[int, int], dict[str, list[int]]] = {}
+    it = progress(cells, len(cells), "tube types (Table III)") if progress else cells
+    with tempfile.TemporaryDirectory() as tmp:
+        for k, n, r in it:
+            base = 10_000 * k + 100 * n + 10 * r
+            known = KNOWN[:k]
+            with TypeLibrary(Path(tmp) / f"lib_{k}_{n}_{r}.sqlite") as lib:
+                res0, gt0 = _run_scan(Path(tmp) / f"b{base}", base, known, n, lib)
+                votes: dict[int, Counter] = {}
+                for s in res0["slots"]:
+                    if s.get("type_id") is not None:
+                        votes.setdefault(s["type_id"], Counter())[gt0["types"][s["row"]][s["col"]]] += 1
+                made_for = {tid: c.most_common(1)[0][0] for tid, c in votes.items()}
+                d = acc.setdefault((k, n), {"match_ok": [], "match_n": [], "new_ok": [], "new_n": []})
+                for extra, idx in ((0, 1), (1, 2), (2, 3)):
+                    names = known + NEW[:extra]
+                    before = {t.id for t in lib.types()}
+                    res, gt = _run_scan(Path(tmp) / f"e{base}_{extra}", base + idx, names, n, lib)
+                    for s in res["slots"]:
+                        t = gt["types"][s["row"]][s["col"]]
+                        if t is None:
+                            continue
+                        tid = s.get("type_id")
+                        if t in known:
+                            d["match_n"].append(1)
+                            d["match_ok"].append(int(tid is not None and made_for.get(tid) == t))
+                        else:
+                            d["new_n"].append(1)
+                            d["new_ok"].append(int(tid is not None and tid not in before))
+    rows = []
+    for (k, n), d in sorted(acc.items()):
+        rows.append({"known_types": k, "tubes": n,
+                     "matching_accuracy": round(sum(d["match_ok"]) / max(len(d["match_n"]), 1), 4),
+                     "new_type_accuracy": round(sum(d["new_ok"]) / max(len(d["new_n"]), 1), 4),
+                     "known_tubes": len(d["match_n"]), "new_tubes": len(d["new_n"])})
+    return {
+        "benchmark": "tuberack-types", "rows": rows, "reps": reps,
+        "matching_accuracy": round(float(np.mean([r["matching_accuracy"] for r in rows])), 4),
+        "new_type_accuracy": round(float(np.mean([r["new_type_accuracy"] for r in rows])), 4),
+        "worst_cell": {"matching": min(r["matching_accuracy"] for r in rows),
+                       "new_type": min(r["new_type_accuracy"] for r in rows)},
+        "paper": {"matching_accuracy": 0.867, "new_type_accuracy": 0.588, "known_types": 4},
+        "targets": {"matching_accuracy": 0.99, "new_type_accuracy": 0.97, "per_cell": True},
+        "eval_seed": EVAL_SEED, "date": time.strftime("%Y-%m-%d"),
+    }
