@@ -65,14 +65,15 @@ def run(n_per_cell: int = 5, tube_counts: tuple[int, ...] = (10, 20, 30, 40), pr
                       "motion_s_mean": round(float(np.mean(d["motion"])), 2),
                       "views_mean": round(float(np.mean(d["views"])), 1),
                       "extraction_ms_per_tube_median": round(float(np.median(d["ms_per_tube"])), 2)})
-    planned = [r for r in table if r["planner"] == "planned"]
+    motion = {(r["tubes"], r["planner"]): r["motion_s_mean"] for r in table}
+    ratio_40 = None
+    if {(40, "raster"), (40, "planned")} <= motion.keys():
+        ratio_40 = round(motion[(40, "planned")] / motion[(40, "raster")], 3)
     return {
         "benchmark": "tuberack-extraction", "rows": table,
         "success": round(sum(sum(rows[(n, "planned")]["ok"]) for n in tube_counts)
                          / max(sum(sum(rows[(n, "planned")]["total"]) for n in tube_counts), 1), 5),
-        "motion_ratio_40": next((r["motion_s_mean"] for r in planned if r["tubes"] == 40), None)
-        and round(next(r["motion_s_mean"] for r in planned if r["tubes"] == 40)
-                  / next(r["motion_s_mean"] for r in table if r["tubes"] == 40 and r["planner"] == "raster"), 3),
+        "motion_ratio_40": ratio_40,
         "paper": {"motion_s": {"10": 12.8, "40": 43.8}, "sam2_success": "99.80-99.98 %", "extraction_s_per_rack":
                   "3.0-10.3 (GPU)"},
         "targets": {"success": 0.999, "ms_per_tube": 20, "motion_ratio_40": 0.5},

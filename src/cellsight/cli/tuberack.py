@@ -21,6 +21,14 @@ def find_rack_yaml(frame_dir: Path, rack: Path | None) -> Path | None:
     return None
 
 
+def load_rack(frame_dir: Path, rack: Path | None):
+    """The RackModel for a frame or scan folder (see ``find_rack_yaml``), else the standard 5x10 rack."""
+    from cellsight.core.rack import RackModel
+
+    path = find_rack_yaml(frame_dir, rack)
+    return RackModel.from_yaml(path) if path else RackModel.standard()
+
+
 @app.command("occupancy")
 def occupancy(
     frame_dir: Path = typer.Argument(..., help="Frame folder (or .npz) of a view from above the rack."),
@@ -38,10 +46,8 @@ def occupancy(
     from cellsight.cells.tuberack import draw_occupancy, estimate_occupancy
     from cellsight.core.errors import InputError
     from cellsight.core.frame import load_frame
-    from cellsight.core.rack import RackModel
 
-    rack_path = find_rack_yaml(frame_dir, rack)
-    model = RackModel.from_yaml(rack_path) if rack_path else RackModel.standard()
+    model = load_rack(frame_dir, rack)
     frame = load_frame(frame_dir)
     res = estimate_occupancy(frame, model, method, depth_model=depth_model)
     data = res.to_json()
@@ -78,13 +84,9 @@ def analyze(
     import open3d  # noqa: F401  (timings below are the algorithm's, not the import's)
 
     from cellsight.cells.tuberack.analyze import analyze_scan
-    from cellsight.core.rack import RackModel
     from cellsight.recognize.library import TypeLibrary
 
-    rack_path = find_rack_yaml(scan if (scan / "global").is_dir() else scan, rack)
-    if rack_path is None and (scan / "rack.yaml").is_file():
-        rack_path = scan / "rack.yaml"
-    model = RackModel.from_yaml(rack_path) if rack_path else RackModel.standard()
+    model = load_rack(scan, rack)
     lib = TypeLibrary(library) if library else None
     try:
         res = analyze_scan(scan, model, lib, scan_id)
