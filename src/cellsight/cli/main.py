@@ -49,7 +49,7 @@ def _root(
 
 
 def _register() -> None:
-    from cellsight.cli import bench, calibrate, depalletize, disassembly, info, sim, train, tuberack, types
+    from cellsight.cli import bench, calibrate, depalletize, disassembly, export, info, sim, train, tuberack, types
 
     info.register(app)
     app.add_typer(sim.app, name="sim")
@@ -63,6 +63,7 @@ def _register() -> None:
         cell.register_bench(bench.app)
     app.add_typer(bench.app, name="bench")
     app.add_typer(train.app, name="train")
+    app.add_typer(export.app, name="export")
 
 
 _register()
