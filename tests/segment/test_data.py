@@ -115,15 +115,25 @@ def test_load_sample_empty_and_invalid_depth(tmp_path):
     assert not s.valid[:, :5].any() and s.valid[:, 5:].all() and np.all(s.xyz[:, :5] == 0)
 
 
+def test_load_sample_without_depth(tmp_path):
+    inst, cls = toy_labels()
+    f = write_labelled(tmp_path / "rgb_only", inst, cls)
+    (f / "depth.png").unlink()
+    s = load_sample(f, {3: 0}, min_pixels=10)
+    assert s.instance_ids.tolist() == [3, 7] and not s.valid.any() and np.all(s.xyz == 0)
+    a = InstanceDataset([f], {3: 0}, size=(16, 12), augment=True, min_pixels=10).sample(0, 1)
+    assert np.all(a.xyz == 0) and not a.valid.any() and len(a) == 2
+
+
 def test_load_sample_bad_inputs(tmp_path):
     inst, cls = toy_labels()
     f = write_labelled(tmp_path / "bad_size", inst, cls)
     cv2.imwrite(str(f / "instances.png"), np.zeros((10, 10), np.uint16))
     with pytest.raises(InputError, match="instances.png is 10x10 but camera.json says 32x24"):
         load_sample(f, {3: 0})
-    g = write_labelled(tmp_path / "no_depth", inst, cls)
-    (g / "depth.png").unlink()
-    with pytest.raises(InputError, match="need both rgb.png and depth.png"):
+    g = write_labelled(tmp_path / "no_rgb", inst, cls)
+    (g / "rgb.png").unlink()
+    with pytest.raises(InputError, match="need rgb.png"):
         load_sample(g, {3: 0})
     h = write_labelled(tmp_path / "rgb_classes", inst, cls)
     cv2.imwrite(str(h / "classes.png"), np.zeros((24, 32, 3), np.uint8))

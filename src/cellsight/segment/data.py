@@ -177,8 +177,8 @@ class _Labelled:
 
 def _load_labelled(frame_dir: Path, class_map: Mapping[int, int], min_pixels: int) -> _Labelled:
     frame = load_frame(frame_dir)
-    if frame.rgb is None or frame.depth_m is None:
-        raise InputError(f"{frame_dir}: training frames need both rgb.png and depth.png")
+    if frame.rgb is None:
+        raise InputError(f"{frame_dir}: training frames need rgb.png")
     shape = frame.shape
     inst = _read_label_png(frame_dir / "instances.png", shape).astype(np.int64)
     cls = _read_label_png(frame_dir / "classes.png", shape).astype(np.int64)
@@ -195,7 +195,8 @@ def _load_labelled(frame_dir: Path, class_map: Mapping[int, int], min_pixels: in
             keep_cls.append(int(class_map[c]))
     ids = np.asarray(keep_ids, np.int64)
     labels = np.where(np.isin(inst, ids), inst, 0).astype(np.uint16)
-    return _Labelled(frame.rgb, xyz_map(frame.depth_m, frame.intrinsics), labels, ids,
+    xyz = np.zeros((*shape, 3), np.float32) if frame.depth_m is None else xyz_map(frame.depth_m, frame.intrinsics)
+    return _Labelled(frame.rgb, xyz, labels, ids,
                      np.asarray(keep_cls, np.int64), frame_dir)
 
 
@@ -211,7 +212,8 @@ def load_sample(frame_dir: str | os.PathLike[str], class_map: Mapping[int, int],
                 min_pixels: int = MIN_PIXELS) -> InstanceTarget:
     """A labelled frame at its own resolution: xyz in metres (xyz_map), one mask per instance whose majority class
     (in classes.png) is a key of ``class_map`` and that has >= ``min_pixels`` pixels; class_ids are the mapped
-    model classes; instances are in instance-id order."""
+    model classes; instances are in instance-id order. rgb.png is required; a frame without depth.png (the HDD
+    scenes' RGB-only top camera) gets xyz = 0 and valid = False everywhere."""
     d = _load_labelled(Path(frame_dir), class_map, min_pixels)
     return _target(d, d.rgb, d.xyz, d.labels, d.xyz[..., 2] > 0)
 
