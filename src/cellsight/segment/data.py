@@ -77,10 +77,11 @@ def normalise_xyz(xyz: np.ndarray, scale_m: float = XYZ_SCALE_M) -> np.ndarray:
     """
     xyz = np.asarray(xyz, dtype=np.float32)
     valid = xyz[..., 2] > 0
-    out = np.zeros_like(xyz)
-    if valid.any():
-        centre = np.median(xyz[valid], axis=0).astype(np.float32)
-        out[valid] = (xyz[valid] - centre) / np.float32(scale_m)
+    if not valid.any():
+        return np.zeros_like(xyz)
+    centre = np.median(xyz[valid], axis=0).astype(np.float32)
+    out = (xyz - centre) * np.float32(1.0 / scale_m)
+    out *= valid[..., None]
     return out
 
 
@@ -221,12 +222,14 @@ def load_sample(frame_dir: str | os.PathLike[str], class_map: Mapping[int, int],
 def jitter_colour(rgb: np.ndarray, brightness: float, contrast: float, saturation: float) -> np.ndarray:
     """Scale brightness, contrast (about the mean grey) and saturation (about each pixel's grey) by the given
     factors, in that order; (H, W, 3) uint8 in and out."""
-    img = rgb.astype(np.float32) * brightness
-    grey = img @ np.array([0.299, 0.587, 0.114], np.float32)
-    img = (img - grey.mean()) * contrast + grey.mean()
-    grey = img @ np.array([0.299, 0.587, 0.114], np.float32)
-    img = grey[..., None] + (img - grey[..., None]) * saturation
-    return np.clip(img + 0.5, 0, 255).astype(np.uint8)
+    img = rgb.astype(np.float32) * np.float32(brightness)
+    grey = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)  # 0.299 R + 0.587 G + 0.114 B
+    mean = np.float32(grey.mean())
+    c, s = np.float32(contrast), np.float32(saturation)
+    img = img * c + mean * (1 - c)
+    grey = grey * c + mean * (1 - c)  # the grey of the contrast-scaled image (the weights sum to 1)
+    img = img * s + (grey * (1 - s))[..., None] + np.float32(0.5)
+    return np.clip(img, 0, 255, out=img).astype(np.uint8)
 
 
 class InstanceDataset:
@@ -287,7 +290,7 @@ class InstanceDataset:
             rng = np.random.default_rng([self.seed, epoch, index])
             flip = rng.random() < FLIP_P
             b, c, s = rng.uniform(1 - JITTER, 1 + JITTER, 3)
-            noise = rng.normal(0.0, DEPTH_NOISE_M, valid.shape).astype(np.float32)
+            noise = rng.standard_normal(valid.shape, dtype=np.float32) * np.float32(DEPTH_NOISE_M)
             if flip:
                 rgb, xyz, labels, valid = rgb[:, ::-1], xyz[:, ::-1].copy(), labels[:, ::-1], valid[:, ::-1]
                 xyz[..., 0] *= -1
