@@ -63,6 +63,9 @@ def _register() -> None:
         cell.register_bench(bench.app)
     app.add_typer(bench.app, name="bench")
     app.add_typer(train.app, name="train")
+    from cellsight.cli import collect  # hardware: collect ..., record
+
+    collect.register(app)
     app.add_typer(export.app, name="export")
 
 

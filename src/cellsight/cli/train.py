@@ -24,14 +24,32 @@ def occupancy(
     out: Path = typer.Option(Path("models_out/occupancy"), "--out", help="Folder for the ONNX model and its card."),
     scenes: int = typer.Option(2400, "--scenes", min=10, help="Training scans."),
     val: int = typer.Option(240, "--val", min=10, help="Validation scans."),
-    epochs: int = typer.Option(14, "--epochs", min=1),
+    epochs: int | None = typer.Option(None, "--epochs", min=1, help="Epochs (default 14; 15 with --finetune)."),
     seed: int = typer.Option(0, "--seed"),
+    finetune: list[Path] | None = typer.Option(None, "--finetune", help="Continue training the shipped model on "
+                                               "recorded frames (DATASET_DIR of `cellsight collect`; repeatable)."),
+    holdout: float = typer.Option(0.2, "--holdout", min=0.01, max=0.9, help="--finetune: held-out share (whole "
+                                  "episodes when there are several)."),
+    lr: float | None = typer.Option(None, "--lr", help="Peak learning rate (default 2e-3; 1e-3 with --finetune)."),
 ) -> None:
-    """Learned occupancy CNN on simulated depth (about 15-20 minutes on 2 cores with the defaults)."""
+    """Learned occupancy CNN on simulated depth (about 15-20 minutes on 2 cores with the defaults), or with
+    --finetune: the shipped model fine-tuned on recorded frames, with before/after accuracy on a held-out split."""
     _need_torch()
+    if finetune:
+        from cellsight.train.occupancy import finetune as run_finetune
+
+        if out == Path("models_out/occupancy"):
+            out = Path("models_out/occupancy_finetuned")
+        m = run_finetune(finetune, out, epochs or 15, lr=lr or 1e-3, holdout=holdout, seed=seed,
+                         progress=progress, log=say)
+        say(f"wrote {out / 'occupancy_cnn.onnx'}: held-out per-slot accuracy {m['before']['heldout_slot_accuracy']:.4f}"
+            f" (shipped) -> {m['after']['heldout_slot_accuracy']:.4f} (fine-tuned on {m['train_frames']} frames, "
+            f"{m['heldout_frames']} held out: {m['split']})")
+        return
+    epochs = epochs or 14
     from cellsight.train.occupancy import train
 
-    m = train(out, scenes, val, epochs, seed=seed, progress=progress, log=say)
+    m = train(out, scenes, val, epochs, lr=lr or 2e-3, seed=seed, progress=progress, log=say)
     say(f"wrote {out / 'occupancy_cnn.onnx'} ({m['onnx_bytes'] / 1e6:.2f} MB): val slot accuracy "
         f"{m['val_slot_accuracy']:.4f}, exact match {m['val_exact_match']:.3f}; copy it to "
         f"src/cellsight/models/occupancy/ to ship it")

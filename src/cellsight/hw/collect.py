@@ -1,0 +1,247 @@
+"""The rearrangement collection loop (the tube-rack paper's semi-automatic labelling): from a known rack state,
+capture, move one random tube to a random empty slot, capture again, ... Every frame's labels follow from the
+initial state and the moves made, so each frame folder gets a ``gt.json`` for free.
+
+Dataset layout (``DATASET_DIR``)::
+
+    collect.json        the run's settings (a rerun must match them; --steps may grow)
+    initial_state.json  the state the run started from
+    journal.jsonl       one JSON line per event, flushed and fsynced before the next action
+    frames/000000/      capture before step 0: camera.json, rgb.png, depth.png, meta.json, gt.json
+    frames/000001/      capture after step 0's move, ...
+
+Journal events: ``move`` (step, src, dst, type) is written *before* the arm moves; ``picked`` after the pick,
+``placed`` after the place. Resume: the state is the initial state plus every ``placed`` move. A ``move`` without
+``placed`` is finished first: if it has ``picked`` or the arm reports a held tube, only the place is repeated; else
+the pick is repeated from the source slot. A frame folder is written under a temporary name and renamed when
+complete, so a crash mid-write leaves no half frame, and frame k is always captured with no move in flight.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from cellsight.core.errors import InputError, UsageError
+from cellsight.core.frame import save_frame
+from cellsight.core.rack import RackModel
+from cellsight.hw.base import Arm, Camera, HardwareError, Slot
+from cellsight.hw.state import RackState
+
+GT_FORMAT = "cellsight-collect-gt/1"
+_MOVE_STREAM = 17
+
+
+@dataclass
+class CollectResult:
+    out: Path
+    frames: int  # frame folders in the dataset
+    steps_done: int
+    captured_now: int  # frames captured by this call
+    resumed: bool
+    motion_s: list[float] = field(default_factory=list)  # per step completed by this call (arm's durations)
+
+
+def choose_move(state: RackState, seed: int, step: int) -> tuple[Slot, Slot]:
+    """A random occupied source and a random empty destination, seeded by (seed, step)."""
+    occ, emp = state.occupied(), state.empty_slots()
+    if not occ or not emp:
+        raise UsageError("the rack state needs at least one tube and one empty slot to rearrange")
+    rng = np.random.default_rng([seed, _MOVE_STREAM, step])
+    return occ[int(rng.integers(len(occ)))], emp[int(rng.integers(len(emp)))]
+
+
+class Journal:
+    """Append-only JSON lines, each flushed and fsynced before returning. A torn last line (crash mid-write) is
+    dropped on reading: its action had not started."""
+
+    def __init__(self, path: Path):
+        self.path = path
+
+    def read(self) -> list[dict[str, Any]]:
+        if not self.path.exists():
+            return []
+        lines = self.path.read_text().splitlines()
+        events = []
+        for i, line in enumerate(lines):
+            try:
+                events.append(json.loads(line))
+            except json.JSONDecodeError:
+                if i != len(lines) - 1:
+                    raise InputError(f"{self.path}: line {i + 1} is corrupt (only the last line may be torn)") from None
+                self.path.write_text("".join(x + "\n" for x in lines[:-1]))  # drop the torn tail
+        return events
+
+    def append(self, event: dict[str, Any]) -> None:
+        with open(self.path, "a") as f:
+            f.write(json.dumps(event) + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+
+
+def replay(initial: RackState, events: list[dict[str, Any]]) -> tuple[RackState, int, dict[str, Any] | None]:
+    """(state after every placed move, number of placed moves, the pending move event with a 'picked' flag)."""
+    state, done, pending = initial.copy(), 0, None
+    for e in events:
+        if e["event"] == "move":
+            pending = dict(e, picked=False)
+        elif e["event"] == "picked" and pending is not None:
+            pending["picked"] = True
+        elif e["event"] == "placed" and pending is not None:
+            state = state.moved(tuple(pending["src"]), tuple(pending["dst"]))  # type: ignore[arg-type]
+            done, pending = done + 1, None
+    return state, done, pending
+
+
+def _settings_match(old: dict[str, Any], new: dict[str, Any]) -> None:
+    for k, v in new.items():
+        if k != "steps" and old.get(k) != v:
+            raise UsageError(f"the dataset was collected with {k} = {old.get(k)!r}, not {v!r}: rerun the same "
+                             f"command to resume, or use a new --out")
+
+
+def frame_dir(out: Path, index: int) -> Path:
+    return out / "frames" / f"{index:06d}"
+
+
+def write_labelled_frame(frame: Any, path: Path, gt: dict[str, Any]) -> Path:
+    """Frame folder + gt.json, written under a temporary name and renamed into place (atomic on POSIX)."""
+    tmp = path.with_name("." + path.name + ".tmp")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    save_frame(frame, tmp)
+    (tmp / "gt.json").write_text(json.dumps(gt, indent=1) + "\n")
+    os.replace(tmp, path)
+    return path
+
+
+def collect_rearrange(camera: Camera, arm: Arm, rack: RackModel, initial: RackState, steps: int, out: str | Path,
+                      seed: int = 0, capture_pose: np.ndarray | None = None, settings: dict[str, Any] | None = None,
+                      log: Callable[[str], None] | None = None, after_journal: Callable[[str, int], None] | None = None
+                      ) -> CollectResult:
+    """Run (or resume) a collection of ``steps`` moves into ``out``: ``steps + 1`` labelled frames.
+
+    ``capture_pose``: T_base_tcp the arm moves to before each capture (None: the camera is not on the arm).
+    ``settings``: what identifies the run (checked on resume). ``after_journal(event, step)``: test hook called
+    right after each journal write. Arm failures stop the arm and raise HardwareError with the step."""
+    out = Path(out)
+    if initial.shape != rack.shape:
+        raise InputError(f"initial state is {initial.shape[0]}x{initial.shape[1]}, rack is {rack.rows}x{rack.cols}")
+    settings = {"seed": seed, "rack": rack.to_dict(), "initial": initial.to_json(rack.name), **(settings or {}),
+                "steps": steps}
+    cfg_path, journal = out / "collect.json", Journal(out / "journal.jsonl")
+    resumed = cfg_path.exists()
+    if resumed:
+        _settings_match(json.loads(cfg_path.read_text()), settings)
+    else:
+        if out.exists() and any(out.iterdir()):
+            raise UsageError(f"{out} is not empty and holds no collection run (collect.json); use a new --out")
+        (out / "frames").mkdir(parents=True, exist_ok=True)
+        (out / "initial_state.json").write_text(json.dumps(initial.to_json(rack.name), indent=1) + "\n")
+    cfg_path.write_text(json.dumps(settings, indent=1) + "\n")  # steps may have grown
+    for stale in (out / "frames").glob(".*.tmp"):
+        shutil.rmtree(stale)
+    hook = after_journal or (lambda event, step: None)
+    say = log or (lambda msg: None)
+    events = journal.read()
+    state, done, pending = replay(initial, events)
+    res = CollectResult(out, 0, done, 0, resumed)
+    placed = [e for e in events if e["event"] == "move" and e["step"] < done]
+    last_move = {"src": placed[-1]["src"], "dst": placed[-1]["dst"]} if placed else None
+
+    def arm_call(what: str, fn: Callable[[], float]) -> float:
+        try:
+            return fn()
+        except HardwareError as e:
+            arm.stop()
+            raise HardwareError(f"step {k}: {what} failed ({e}); arm stopped. The journal keeps the move: check the "
+                                f"cell, then rerun the same command to resume") from None
+        except Exception as e:  # an SDK exception the adapter did not wrap: still stop first
+            arm.stop()
+            raise HardwareError(f"step {k}: {what} failed ({e.__class__.__name__}: {e}); arm stopped. Rerun the "
+                                f"same command to resume") from None
+        except BaseException:  # Ctrl-C or a kill: halt the arm, then let it through
+            arm.stop()
+            raise
+
+    def do_move(move: dict[str, Any]) -> None:
+        nonlocal state, done, last_move
+        src, dst = tuple(move["src"]), tuple(move["dst"])
+        t = 0.0
+        if not move.get("picked"):
+            held = arm.holding()
+            if held:
+                say(f"step {k}: the gripper holds the tube from {src}; placing it in {dst}")
+            else:
+                t += arm_call(f"pick at {src}", lambda: arm.pick(src))  # type: ignore[arg-type]
+                journal.append({"event": "picked", "step": k})
+                hook("picked", k)
+        t += arm_call(f"place at {dst}", lambda: arm.place(dst))  # type: ignore[arg-type]
+        journal.append({"event": "placed", "step": k, "motion_s": round(t, 3)})
+        hook("placed", k)
+        state = state.moved(src, dst)  # type: ignore[arg-type]
+        done += 1
+        res.motion_s.append(t)
+        last_move = {"src": list(src), "dst": list(dst)}
+
+    k = done
+    if pending is not None:
+        if not (frame_dir(out, k) / "gt.json").exists():
+            raise InputError(f"{out}: move {k} is journaled but frame {k} is missing; the dataset is inconsistent")
+        say(f"resuming the move of step {k} ({tuple(pending['src'])} -> {tuple(pending['dst'])})")
+        do_move(pending)
+        k = done
+    elif resumed:
+        say(f"resuming at step {k} of {steps}")
+    while True:
+        fdir = frame_dir(out, k)
+        if not (fdir / "gt.json").exists():
+            if capture_pose is not None:
+                arm_call("move to the capture pose", lambda: arm.move_to(capture_pose))
+            frame = camera.capture()
+            gt = {"format": GT_FORMAT, "step": k, "rack": rack.name, "rows": rack.rows, "cols": rack.cols,
+                  "occupancy": state.occupancy.astype(int).tolist(), "source": "rearrangement journal",
+                  "moved_in_previous_step": last_move}
+            if any(t is not None for t in state.types.ravel()):
+                gt["types"] = state.to_json()["types"]
+            write_labelled_frame(frame, fdir, gt)
+            res.captured_now += 1
+        if k >= steps:
+            break
+        src, dst = choose_move(state, seed, k)
+        tname = state.types[src]
+        move = {"event": "move", "step": k, "src": list(src), "dst": list(dst), "type": tname}
+        journal.append(move)
+        hook("move", k)
+        do_move(move)
+        k = done
+    res.steps_done = done
+    res.frames = sum(1 for _ in (out / "frames").glob("[0-9]*"))
+    return res
+
+
+def dataset_frames(root: str | Path) -> list[tuple[Path, dict[str, Any]]]:
+    """Every labelled frame folder (``gt.json`` beside ``camera.json``) under ``root``, sorted by path."""
+    root = Path(root)
+    if not root.exists():
+        raise InputError(f"{root}: no such dataset folder")
+    out = []
+    for gt_path in sorted(root.rglob("gt.json")):
+        d = gt_path.parent
+        if d.name.startswith(".") or not (d / "camera.json").is_file():
+            continue
+        try:
+            gt = json.loads(gt_path.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError):
+            raise InputError(f"{gt_path}: not valid JSON") from None
+        if not isinstance(gt, dict) or "occupancy" not in gt:
+            raise InputError(f"{gt_path}: no occupancy grid")
+        out.append((d, gt))
+    return out
