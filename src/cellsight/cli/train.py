@@ -72,3 +72,34 @@ def screws(
     say(f"wrote {out}/screw_cnn_a.onnx and screw_cnn_b.onnx: validation accuracy {m['val_accuracy_ensemble']:.4f} "
         f"(TP {cm['tp']}, TN {cm['tn']}, FP {cm['fp']}, FN {cm['fn']}); copy them with MODEL_CARD.md and "
         f"metrics.json to src/cellsight/models/screws/ to ship them")
+
+
+@app.command("masknet")
+def masknet(
+    out: Path = typer.Option(Path("models_out/masknet"), "--out", help="Folder for masknet.onnx, masknet.json, card."),
+    config: str = typer.Option("lite", "--config", help="lite | paper, optionally +ablation (e.g. lite+no_dan)."),
+    pallets: int = typer.Option(320, "--pallets", min=2, help="Simulated training pallets (two frames each)."),
+    val: int = typer.Option(24, "--val", min=1, help="Simulated validation pallets."),
+    data: list[Path] = typer.Option(None, "--data", help="Train on these labelled frame folders instead."),
+    preset: str = typer.Option("pallet", "--preset", help="Classes of --data: pallet | hdd-parts."),
+    epochs: int = typer.Option(18, "--epochs", min=1),
+    batch: int = typer.Option(8, "--batch", min=1),
+    time_limit: float | None = typer.Option(None, "--time-limit", min=1.0,
+                                            help="Minutes of training: the learning rate anneals by elapsed time "
+                                                 "too, and training stops when it is spent."),
+    resume: bool = typer.Option(False, "--resume", help="Continue from OUT/checkpoint.pt."),
+    seed: int = typer.Option(0, "--seed"),
+) -> None:
+    """MaskNet instance segmentation (RGB + XYZ) on simulated camshaft pallets; lite trains in under an hour."""
+    _need_torch()
+    from cellsight.segment.data import PRESETS
+    from cellsight.train.masknet import train
+
+    if preset not in PRESETS:
+        raise UsageError(f"--preset must be one of {', '.join(PRESETS)}, got {preset!r}")
+    m = train(out, config, pallets, val, epochs=epochs, batch=batch, seed=seed, data_dirs=data or None,
+              preset=PRESETS[preset], resume=resume, time_limit_min=time_limit, progress=progress, log=say)
+    last = m["history"][-1]
+    say(f"wrote {out}/masknet.onnx ({m['params'] / 1e6:.2f} M parameters, {m['train_s'] / 60:.1f} min): validation "
+        f"F1 {last['val_f1']:.3f}, mean mask IoU {last['val_mean_iou']:.3f}; copy masknet.onnx, masknet.json, "
+        f"MODEL_CARD.md and metrics.json to src/cellsight/models/masknet/ to ship it")
