@@ -33,7 +33,8 @@ def plan(
     part_length_mm: float | None = typer.Option(None, "--part-length-mm", min=1.0,
                                                 help="Known camshaft length: completes shafts with a hidden end."),
     diameter_mm: float = typer.Option(44.0, "--diameter-mm", min=1.0, help="Nominal section diameter."),
-    segmenter: str = typer.Option("depth", "--segmenter", help="Segmentation backend (depth)."),
+    segmenter: str = typer.Option("depth", "--segmenter",
+                                  help="Segmentation backend: depth | masknet | masknet:MODEL_DIR."),
 ) -> None:
     """Instances, grasp points (camera and robot frame) and the pick order of one frame."""
     import cv2
@@ -169,3 +170,27 @@ def register_bench(bench_app: typer.Typer) -> None:
             f"frames); first pick uncovered top-layer {sg['first_pick_ok']}/{sg['frames']}; plan median "
             f"{s['plan_ms']['median']:.0f} ms (p95 {s['plan_ms']['p95']:.0f}) per 1280x960 frame; "
             f"{s['wall_s']:.0f} s; summary in {out / 'summary.json'}")
+
+    @bench_app.command("masknet")
+    def masknet(
+        out: Path = typer.Option(Path("bench_out/masknet"), "--out", help="Folder for summary.json and the curves."),
+        model: Path | None = typer.Option(None, "--model", help="MaskNet folder (default: the shipped model)."),
+        pallets: int = typer.Option(20, "--pallets", min=1, help="Held-out pallets (two frames each)."),
+        quick: bool = typer.Option(False, "--quick", help="4 pallets, no re-exported FPS check (same code path)."),
+        compare: list[Path] = typer.Option(None, "--compare", help="More MaskNet folders (e.g. ablations)."),
+        yolo: Path | None = typer.Option(None, "--yolo", help="predictions.json of `bench yolo-baseline`."),
+        data: Path | None = typer.Option(None, "--data", help="Where the held-out pallets are rendered/reused."),
+    ) -> None:
+        """Depalletizing paper's segmentation table: P / R / F1 at IoU 0.6, mask mAP, curves, FPS."""
+        from cellsight.bench.masknet import run as bench_run
+
+        s = bench_run(model, 4 if quick else pallets, compare or (), yolo, out, data, progress=progress,
+                      fps=not quick)
+        say("model                  P       R       F1      mAP50   mAP50:95   ms/frame")
+        for name, r in s["models"].items():
+            say(f"{name:20s} {r['precision']:.4f}  {r['recall']:.4f}  {r['f1']:.4f}  {r['map50'] or 0:.4f}  "
+                f"{r['map'] or 0:.4f}     {r['ms_per_frame_median']:.0f}")
+        for size, r in s.get("network_fps", {}).items():
+            say(f"network alone at {size}: {r['ms']:.0f} ms ({r['fps']:.1f} FPS, ONNX Runtime, this CPU)")
+        say(f"{s['frames']} frames of seed {s['seed']} ({s['layers'][0]}-{s['layers'][1]} layers); summary in "
+            f"{out / 'summary.json'}")

@@ -13,6 +13,7 @@ works at any resolution.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -140,13 +141,20 @@ class DepthSegmenter:
                          data={k: np.array(v, np.float32) for k, v in data.items()})
 
 
-#: Backends by name; a learned segmenter registers here when it lands.
-SEGMENTERS: dict[str, type] = {"depth": DepthSegmenter}
+def _masknet(path: str | None = None) -> Segmenter:
+    from cellsight.segment.masknet.infer import cached_segmenter
+
+    return cached_segmenter(path)
+
+
+#: Backends by name: factories taking an optional argument (``name:ARG`` on the command line, e.g.
+#: ``masknet:models_out/masknet`` for a model folder of your own).
+SEGMENTERS: dict[str, Callable[..., Segmenter]] = {"depth": lambda arg=None: DepthSegmenter(), "masknet": _masknet}
 
 
 def get_segmenter(name: str = "depth") -> Segmenter:
-    """A segmenter backend by name (``SEGMENTERS``)."""
-    try:
-        return SEGMENTERS[name]()
-    except KeyError:
-        raise UsageError(f"unknown segmenter {name!r}; choose one of {', '.join(SEGMENTERS)}") from None
+    """A segmenter backend by name (``SEGMENTERS``), optionally ``name:ARG`` (the model folder for masknet)."""
+    base, _, arg = name.partition(":")
+    if base not in SEGMENTERS:
+        raise UsageError(f"unknown segmenter {base!r}; choose one of {', '.join(SEGMENTERS)}")
+    return SEGMENTERS[base](arg or None)

@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import os
 from dataclasses import dataclass
+from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
@@ -143,3 +144,9 @@ class MaskNetSegmenter:
         cls, boxes, coef, protos = self.raw(frame)
         h, w = frame.shape
         return decode(cls[0], boxes[0], coef[0], protos[0], self.config.input_size, (w, h), self.decode_config)
+
+
+@lru_cache(maxsize=4)
+def cached_segmenter(folder: str | None = None) -> MaskNetSegmenter:
+    """One loaded segmenter per model folder and process (``get_segmenter("masknet[:FOLDER]")``)."""
+    return MaskNetSegmenter(folder)
