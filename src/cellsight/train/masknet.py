@@ -12,6 +12,7 @@ from __future__ import annotations
 import json
 import math
 import time
+import warnings
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -128,8 +129,10 @@ def export_onnx(model: Any, cfg: MaskNetConfig, path: Path) -> None:
     rgb = torch.rand(1, 3, h, w) * 255
     args: tuple[Any, ...] = (rgb, torch.randn(1, 3, h, w)) if cfg.uses_xyz else (rgb,)
     names = ["rgb", "xyz"] if cfg.uses_xyz else ["rgb"]
-    torch.onnx.export(model, args, str(path), input_names=names, output_names=["cls", "boxes", "coef", "protos"],
-                      opset_version=17, dynamo=False)
+    with warnings.catch_warnings():  # the tracer notes the fixed input size (the graph is exported for it)
+        warnings.simplefilter("ignore")
+        torch.onnx.export(model, args, str(path), input_names=names,
+                          output_names=["cls", "boxes", "coef", "protos"], opset_version=17, dynamo=False)
 
 
 def train(out_dir: str | Path, config: str | MaskNetConfig = "lite", n_train: int = 320, n_val: int = 24,
