@@ -4,7 +4,7 @@ STAMP := $(VENV)/.cellsight-installed
 TEST_STAMP := $(VENV)/.cellsight-test-installed
 DEMO_DIR := demo_out
 
-.PHONY: demo test install train-env lint bench clean
+.PHONY: demo test install train-env baseline-env lint bench clean
 
 $(STAMP): pyproject.toml scripts/setup.sh
 	bash scripts/setup.sh
@@ -18,6 +18,15 @@ install: $(STAMP)
 
 train-env: $(STAMP)
 	bash scripts/setup.sh --train
+
+# Optional YOLO11n-seg baseline (`cellsight bench yolo-baseline`) in its own venv: ~6 GB, never in .venv.
+BASELINE_STAMP := .venv-baseline/.cellsight-baseline-installed
+
+$(BASELINE_STAMP): scripts/setup_baseline.sh
+	bash scripts/setup_baseline.sh
+	@touch $(BASELINE_STAMP)
+
+baseline-env: $(BASELINE_STAMP)
 
 demo: $(STAMP)
 	bash scripts/demo.sh $(DEMO_DIR)

@@ -61,6 +61,9 @@ def _register() -> None:
     for cell in (disassembly, depalletize):
         cell.register_sim(sim.app)
         cell.register_bench(bench.app)
+    from cellsight.cli import baseline  # optional YOLO11n-seg baseline (its own venv)
+
+    baseline.register_bench(bench.app)
     app.add_typer(bench.app, name="bench")
     app.add_typer(train.app, name="train")
     from cellsight.cli import collect  # hardware: collect ..., record
