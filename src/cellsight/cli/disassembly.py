@@ -72,18 +72,30 @@ def analyze(
     scene: Path = typer.Argument(..., help="Scene folder (rgbd/ + optional top/) or an RGB-D frame folder."),
     out: Path = typer.Option(..., "--out", help="predicates.json"),
     clusterer: str = typer.Option("dbscan", "--clusterer", help="dbscan | hdbscan"),
+    parts_model: list[Path] = typer.Option(None, "--parts-model", help="Parts model folder (`cellsight train "
+                                           "parts`); repeat for both variants. Default: the shipped ones."),
+    no_parts: bool = typer.Option(False, "--no-parts", help="Skip part segmentation."),
 ) -> None:
     """All detectors on one scene, merged into one predicate document (predicates.json)."""
     from cellsight.cells.disassembly.gaps import GapConfig
+    from cellsight.cells.disassembly.parts import load_parts_model
     from cellsight.cells.disassembly.predicates import AnalyzeConfig, analyze, load_scene
 
+    if no_parts and parts_model:
+        raise UsageError("--no-parts and --parts-model exclude each other")
+    for p in parts_model or []:
+        load_parts_model(p)  # a bad folder fails before the scene is read
+    models = () if no_parts else (tuple(parts_model) if parts_model else None)
     rgbd, top = load_scene(scene)
-    doc = analyze(rgbd, top, AnalyzeConfig(gaps=GapConfig(clusterer=clusterer)))
+    doc = analyze(rgbd, top, AnalyzeConfig(gaps=GapConfig(clusterer=clusterer), parts_models=models))
     write_json(doc, out)
     vols = ", ".join(f"{g['volume_cm3']:.2f}" for g in doc["gaps"][:8])
-    say(f"predicates: {len(doc['gaps'])} gap(s) [{vols}] cm3; {len(doc.get('screws', []))} screw(s) in the "
+    parts = doc.get("parts")
+    part_txt = "" if parts is None else (f"{len(parts)} part(s) in the "
+                                         f"{'/'.join(m['image'] for m in doc['parts_models'])} image; ")
+    say(f"predicates: {len(doc['gaps'])} gap(s) [{vols}] cm3; {part_txt}{len(doc.get('screws', []))} screw(s) in the "
         f"{doc.get('screws_image', '-')} image; surface {doc['surface']['height_m'] * 1000:.1f} mm above the support "
-        f"plane; not yet detected: {', '.join(doc['absent'])}; {doc['timing_ms']['total']:.0f} ms; wrote {out}")
+        f"plane; not yet detected: {', '.join(doc['absent']) or '-'}; {doc['timing_ms']['total']:.0f} ms; wrote {out}")
 
 
 @app.command("screws")
@@ -171,6 +183,35 @@ def register_sim(sim_app: typer.Typer) -> None:
 
 
 def register_bench(bench_app: typer.Typer) -> None:
+    @bench_app.command("disassembly-parts")
+    def bench_parts(
+        out: Path = typer.Option(Path("bench_out/disassembly-parts"), "--out", help="Folder for summary.json."),
+        model: Path = typer.Option(None, "--model", help="Parts model folder (default: the shipped one)."),
+        variant: str = typer.Option(None, "--variant", help="rgb | rgbxyz (default: the model's own; rgb)."),
+        drives: int = typer.Option(60, "--drives", min=1, help="Held-out simulated drives."),
+        quick: bool = typer.Option(False, "--quick", help="12 drives instead of --drives."),
+    ) -> None:
+        """HDD paper Table 1: part mask AP / AP50 / AP75 / AP_s,m,l (0-100) on held-out brands and damage."""
+        from cellsight.bench.disassembly_parts import PAPER, run
+
+        s = run(out, model, variant, drives, quick, progress=progress)
+        write_json(s, out / "summary.json")
+        say(f"{s['drives']} held-out drives ({', '.join(s['brands'])}; {s['gt_instances']} part instances), "
+            f"{s['variant']} model {s['model']}")
+
+        def f(v: float | None) -> str:
+            return "   -" if v is None else f"{v:5.1f}"
+
+        say(f"{'set':22s} {'images':>6s} {'AP':>5s} {'AP50':>5s} {'AP75':>5s} {'AP_s':>5s} {'AP_m':>5s} {'AP_l':>5s}")
+        for name, e in {"all": {"images": s["drives"], **s}, **s["subsets"]}.items():
+            if e["images"]:
+                say(f"{name:22s} {e['images']:6d} {f(e['mask_ap'])} {f(e['ap50'])} {f(e['ap75'])} {f(e['ap_s'])} "
+                    f"{f(e['ap_m'])} {f(e['ap_l'])}")
+        say("per class AP: " + ", ".join(f"{k} {f(v['ap']).strip()}" for k, v in s["per_class"].items()))
+        say(f"{s['ms_per_image_median']:.0f} ms per {s['image_size'][0]}x{s['image_size'][1]} image (median); "
+            "paper mask AP: " + ", ".join(f"{k} {v}" for k, v in PAPER.items()))
+        say(f"summary in {out / 'summary.json'}")
+
     @bench_app.command("disassembly-screws")
     def bench_screws(
         out: Path = typer.Option(Path("bench_out/disassembly-screws"), "--out", help="Folder for summary.json."),

@@ -103,3 +103,42 @@ def masknet(
     say(f"wrote {out}/masknet.onnx ({m['params'] / 1e6:.2f} M parameters, {m['train_s'] / 60:.1f} min): validation "
         f"F1 {last['val_f1']:.3f}, mean mask IoU {last['val_mean_iou']:.3f}; copy masknet.onnx, masknet.json, "
         f"MODEL_CARD.md and metrics.json to src/cellsight/models/masknet/ to ship it")
+
+
+@app.command("parts")
+def parts(
+    variant: str = typer.Option("rgb", "--variant", help="rgb (top camera, RGB only) | rgbxyz (45-degree RGB-D)."),
+    out: Path = typer.Option(None, "--out", help="Folder for masknet.onnx, the card and data/ "
+                             "(default models_out/parts_VARIANT)."),
+    drives: int = typer.Option(600, "--drives", min=2, help="Simulated training drives (one frame each)."),
+    epochs: int = typer.Option(16, "--epochs", min=1),
+    batch: int = typer.Option(8, "--batch", min=1),
+    size: str = typer.Option("512x384", "--size", help="Model input (and training render) size WxH, multiples "
+                             "of 32."),
+    time_limit: float | None = typer.Option(45.0, "--time-limit", min=0.1,
+                                            help="Minutes of training (rendering not counted); the learning rate "
+                                                 "anneals by elapsed time too."),
+    resume: bool = typer.Option(False, "--resume", help="Reuse OUT/data and continue from OUT/checkpoint.pt."),
+    workers: int = typer.Option(2, "--workers", min=1, help="Processes rendering the drives."),
+    seed: int = typer.Option(0, "--seed"),
+) -> None:
+    """MaskNet for the 12 HDD part classes on simulated drives (5 training brands; 2 brands and bent lids held
+    out for `bench disassembly-parts`); defaults fit in about an hour on 2 cores."""
+    from cellsight.train.parts import check_variant
+
+    check_variant(variant)
+    out = out or Path(f"models_out/parts_{variant}")
+    try:
+        w, h = (int(v) for v in size.lower().split("x"))
+    except ValueError:
+        raise UsageError(f"--size must be WxH (e.g. 512x384), got {size!r}") from None
+    _need_torch()
+    from cellsight.train.parts import train
+
+    m = train(out, variant, drives, epochs, batch=batch, input_size=(w, h), time_limit_min=time_limit,
+              resume=resume, seed=seed, workers=workers, progress=progress, log=say)
+    last = m["history"][-1]
+    say(f"wrote {out}/masknet.onnx ({variant}, {m['params'] / 1e6:.2f} M parameters, {m['onnx_bytes'] / 1e6:.1f} MB; "
+        f"rendering {m['parts']['render_s']:.0f} s + training {m['train_s'] / 60:.1f} min): validation F1 "
+        f"{last['val_f1']:.3f}, mean mask IoU {last['val_mean_iou']:.3f}; copy masknet.onnx, masknet.json, "
+        f"MODEL_CARD.md and metrics.json to src/cellsight/models/parts_{variant}/ to ship it")

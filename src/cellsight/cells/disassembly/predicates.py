@@ -10,7 +10,13 @@ under ``"absent"``), never faked. Layout (``format: cellsight-hdd-predicates/1``
                "center_px_top" (when a top camera is given), "mask_rgbd": COCO RLE}],
      "screws": [{"center_px", "radius_px", "score", "box_xyxy", "center_world_m", "diameter_mm"}] (in the top image
      when there is one, else in the RGB-D image; 3-D via the pixel map or the frame's own depth),
-     "pixel_map": {...}, "absent": ["parts"], "timing_ms": {...}}
+     "parts": [{"id", "class", "class_id", "score", "image", "box_xyxy", "center_px", "area_px", "mask": COCO RLE,
+                "center_camera_m" (RGB-D frame), "center_world_m" (when 3-D is known)}] (with a parts model:
+                ``cells/disassembly/parts.py``), "parts_models": [{"folder", "variant", "image", "input_size"}],
+     "pixel_map": {...}, "absent": [...], "absent_reasons": {"parts": why} (no parts model), "timing_ms": {...}}
+
+Without a parts model ``parts`` stays under ``absent`` (the document then matches the one before parts existed);
+every addition is an extra field, so readers of version 1 keep working.
 """
 
 from __future__ import annotations
@@ -23,6 +29,7 @@ from typing import Any
 import numpy as np
 
 from cellsight.cells.disassembly.gaps import GapConfig, detect_gaps
+from cellsight.cells.disassembly.parts import cached_parts_model, detect_parts, find_parts_models
 from cellsight.cells.disassembly.pixel3d import PixelMapConfig, fit_pixel_map
 from cellsight.core.errors import InputError
 from cellsight.core.frame import RGBDFrame, load_frame
@@ -37,6 +44,9 @@ class AnalyzeConfig:
     gaps: GapConfig = field(default_factory=GapConfig)
     pixel_map: PixelMapConfig = field(default_factory=PixelMapConfig)
     screws: bool = True   # needs the shipped screw models (cellsight/models/screws)
+    #: parts model folders (``cellsight train parts``); None = the shipped ones found in cellsight/models
+    #: (parts_rgb, parts_rgbxyz), () = no parts
+    parts_models: tuple[str | Path, ...] | None = None
 
 
 def load_scene(path: str | Path) -> tuple[RGBDFrame, RGBDFrame | None]:
@@ -85,6 +95,33 @@ def _frame_info(f: RGBDFrame) -> dict[str, Any]:
             "T_world_camera": None if f.T_world_camera is None else np.round(f.T_world_camera, 9).tolist()}
 
 
+NO_PARTS_MODEL = ("no parts model: none shipped in cellsight/models/parts_rgb or parts_rgbxyz and none given "
+                  "(train one with `cellsight train parts`, pass --parts-model DIR)")
+
+
+def _parts(doc: dict[str, Any], rgbd: RGBDFrame, top: RGBDFrame | None, pixel_map: Any, config: AnalyzeConfig,
+           tm: dict[str, float]) -> None:
+    """Run the parts models: rgb ones on the top frame (the RGB-D frame's colour image without one), rgbxyz ones on
+    the RGB-D frame. Adds ``parts`` / ``parts_models`` or leaves parts absent with the reason."""
+    folders = find_parts_models() if config.parts_models is None else list(config.parts_models)
+    if not folders:
+        doc["absent_reasons"] = {"parts": NO_PARTS_MODEL if config.parts_models is None else "parts models off"}
+        return
+    t1 = time.perf_counter()
+    doc["parts"], doc["parts_models"] = [], []
+    for folder in folders:
+        pm = cached_parts_model(folder)
+        on_top = pm.image == "top" and top is not None and top.rgb is not None
+        frame, image = (top, "top") if on_top else (rgbd, "rgbd")
+        assert frame is not None
+        for d in detect_parts(pm, frame, image, pixel_map if on_top else None):
+            doc["parts"].append({"id": len(doc["parts"]), **d})
+        doc["parts_models"].append({"folder": str(pm.folder), "variant": pm.variant, "image": image,
+                                    "input_size": list(pm.segmenter.config.input_size)})
+    doc["absent"].remove("parts")
+    tm["parts"] = round((time.perf_counter() - t1) * 1000, 2)
+
+
 def analyze(rgbd: RGBDFrame, top: RGBDFrame | None = None, config: AnalyzeConfig | None = None) -> dict[str, Any]:
     """Gaps from the RGB-D frame; with a top camera (both poses known) each gap also gets its top-image pixel and
     the kNN pixel->3D map is fitted (its size reported) so other detectors' pixels can be lifted."""
@@ -116,6 +153,7 @@ def analyze(rgbd: RGBDFrame, top: RGBDFrame | None = None, config: AnalyzeConfig
         doc["pixel_map"] = {"method": pixel_map.method, "k": config.pixel_map.k,
                             "zbuffer": config.pixel_map.zbuffer, "points": pixel_map.n_points}
         tm["pixel_map"] = round((time.perf_counter() - t1) * 1000, 2)
+    _parts(doc, rgbd, top, pixel_map, config, tm)
     if config.screws:
         t1 = time.perf_counter()
         doc["screws"] = _screws(top if top is not None and top.rgb is not None else rgbd, pixel_map)

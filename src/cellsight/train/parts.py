@@ -1,0 +1,184 @@
+"""``cellsight train parts``: MaskNet (the shared segmentation family) on simulated hard drives for the 12 part
+classes of ``sim/scenes/hdd_parts.py`` (preset ``hdd-parts``), in two variants:
+
+- ``rgb``: the monocular top camera's frames (``top/``), one ViT branch (``modalities="rgb"``);
+- ``rgbxyz``: the 45-degree RGB-D camera's frames (``rgbd/``), RGB + back-projected XYZ branches fused by AFF.
+
+Split (the benchmark, ``bench/disassembly_parts.py``, draws the held-out side): training drives come from
+``TRAIN_SEED`` with the five ``TRAIN_BRANDS`` only; ``HELDOUT_BRANDS`` (brand_f, brand_g) and the held-out damage
+setting ``HELDOUT_DAMAGE`` (a bent lid) never appear in training: scene indices whose draw gives a bent lid are
+skipped. Training drives are damaged (a missing part) with p = 0.05 (the HDD paper's 5 % damaged devices) and have a
+removed part lying on top with p = 0.05; all six stages and both table states are drawn.
+
+Frames are rendered at the model's input size (4:3, e.g. 512 x 384), so no resizing happens in training; the
+model resizes any frame at inference (the benchmark feeds 1024 x 768 renders).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from cellsight.core.errors import UsageError
+from cellsight.segment.data import HDD_PARTS, find_frames
+from cellsight.segment.masknet.config import MaskNetConfig, get_config
+from cellsight.sim.scenes.hdd_parts import BRAND_NAMES
+
+TRAIN_SEED = 530_000
+TRAIN_BRANDS = BRAND_NAMES[:5]
+HELDOUT_BRANDS = BRAND_NAMES[5:]
+HELDOUT_DAMAGE = "bent_lid"
+TRAIN_DAMAGED_P = 0.05  # the HDD paper: 5 % of its 500 annotated devices were damaged
+TRAIN_MISPLACED_P = 0.05
+#: variant -> (camera view the frames come from, MaskNet modalities)
+VARIANTS = {"rgb": ("top", "rgb"), "rgbxyz": ("rgbd", "rgbxyz")}
+DEFAULT_INPUT_SIZE = (512, 384)  # (W, H): the drives' 4:3 aspect, multiples of 32
+#: Defaults sized for <= 60 min on 2 cores: ~0.5 s per drive to render (2 workers) + a 45-minute training budget.
+DEFAULT_DRIVES = 600
+DEFAULT_EPOCHS = 16
+DEFAULT_TIME_LIMIT_MIN = 45.0
+
+
+def check_variant(variant: str) -> tuple[str, str]:
+    """(view, modalities) of a variant; UsageError for an unknown one."""
+    if variant not in VARIANTS:
+        raise UsageError(f"--variant must be one of {', '.join(VARIANTS)}, got {variant!r}")
+    return VARIANTS[variant]
+
+
+def parts_config(variant: str, input_size: tuple[int, int] = DEFAULT_INPUT_SIZE,
+                 base: str | MaskNetConfig = "lite") -> MaskNetConfig:
+    """MaskNet config of a parts variant: ``base`` (lite) with the 12 part classes, the variant's modalities and
+    ``input_size`` (W, H; multiples of 32)."""
+    _, modalities = check_variant(variant)
+    cfg = get_config(base) if isinstance(base, str) else base
+    return cfg.with_(name=f"parts-{variant}", class_names=HDD_PARTS.names, modalities=modalities,
+                     input_size=(int(input_size[0]), int(input_size[1])))
+
+
+def training_scene_config(image_size: tuple[int, int] = DEFAULT_INPUT_SIZE, sensor: str = "d405") -> Any:
+    from cellsight.sim.scenes.hdd import HddConfig
+
+    return HddConfig(brands=TRAIN_BRANDS, damaged_p=TRAIN_DAMAGED_P, misplaced_p=TRAIN_MISPLACED_P,
+                     image_size=image_size, sensor=sensor)
+
+
+def training_indices(n: int, seed: int = TRAIN_SEED, config: Any = None) -> list[int]:
+    """The first ``n`` scene indices of ``seed`` whose drive is not in the held-out damage setting (a bent lid).
+    Building a scene without rendering it costs ~15 ms, so the filter is cheap."""
+    from cellsight.sim.scenes.hdd import make_hdd_scene
+
+    config = config or training_scene_config()
+    out, i = [], 0
+    while len(out) < n:
+        if make_hdd_scene(seed, i, config).damaged != HELDOUT_DAMAGE:
+            out.append(i)
+        i += 1
+    return out
+
+
+def _render(job: tuple[Path, int, int, Any, str]) -> str:
+    from cellsight.sim.scenes.hdd import write_hdd_scene
+
+    out, seed, i, cfg, view = job
+    return str(write_hdd_scene(out, seed, i, cfg, views=(view,)))
+
+
+def simulate_drives(root: str | Path, n: int, variant: str, image_size: tuple[int, int] = DEFAULT_INPUT_SIZE,
+                    seed: int = TRAIN_SEED, workers: int = 1, progress: Callable | None = None) -> list[Path]:
+    """Render ``n`` training drives (only the variant's camera) as ``root/drive_NNNNN/{top|rgbd}/``; drives already
+    there (gt.json written) are kept, so a second call or ``--resume`` reuses them. Returns the frame folders."""
+    from concurrent.futures import ProcessPoolExecutor
+    from multiprocessing import get_context
+
+    view, _ = check_variant(variant)
+    root = Path(root)
+    cfg = training_scene_config(image_size)
+    jobs = [(root / f"drive_{k:05d}", seed, i, cfg, view) for k, i in enumerate(training_indices(n, seed, cfg))
+            if not (root / f"drive_{k:05d}" / "gt.json").is_file()]
+    if jobs:
+        desc = f"rendering {len(jobs)} drives ({view} camera, seed {seed})"
+        workers = max(1, min(workers, os.cpu_count() or 1, len(jobs)))
+        if workers == 1:
+            it = (_render(j) for j in jobs)
+            for _ in (it if progress is None else progress(it, len(jobs), desc)):
+                pass
+        else:  # 'spawn': Open3D's thread pool does not survive fork safely
+            with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as ex:
+                it = ex.map(_render, jobs, chunksize=4)
+                for _ in (it if progress is None else progress(it, len(jobs), desc)):
+                    pass
+    frames = [p for p in find_frames(root) if p.name == view and p.parent.name < f"drive_{n:05d}"]
+    return frames
+
+
+def train(out_dir: str | Path, variant: str = "rgb", drives: int = DEFAULT_DRIVES, epochs: int = DEFAULT_EPOCHS,
+          batch: int = 8, input_size: tuple[int, int] = DEFAULT_INPUT_SIZE,
+          time_limit_min: float | None = DEFAULT_TIME_LIMIT_MIN, resume: bool = False, seed: int = 0,
+          workers: int = 2, model_config: MaskNetConfig | None = None, progress: Callable | None = None,
+          log: Callable = print) -> dict[str, Any]:
+    """Simulate ``drives`` training drives under ``out_dir/data``, train MaskNet on them (validation: the last
+    10 % of the drives) and write ``masknet.onnx``, ``masknet.json``, ``metrics.json`` (with a ``parts`` entry: the
+    split) and a parts MODEL_CARD.md into ``out_dir``. ``model_config`` replaces the lite base (tests use a tiny
+    one); its input size is replaced by ``input_size``. Returns the metrics."""
+    from cellsight.train.masknet import train as train_masknet
+
+    view, _ = check_variant(variant)
+    if drives < 2:
+        raise UsageError(f"--drives must be at least 2 (one for validation), got {drives}")
+    cfg = parts_config(variant, input_size, model_config or "lite")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.time()
+    frames = simulate_drives(out / "data", drives, variant, cfg.input_size, TRAIN_SEED, workers, progress)
+    t_render = time.time() - t0
+    log(f"{len(frames)} {view} frames rendered or reused in {t_render:.0f} s "
+        f"({t_render / max(drives, 1):.2f} s per drive)")
+    m = train_masknet(out, cfg, epochs=epochs, batch=batch, seed=seed, data_dirs=[out / "data"],
+                      preset=HDD_PARTS, resume=resume, time_limit_min=time_limit_min, progress=progress, log=log)
+    m["parts"] = {"variant": variant, "view": view, "drives": drives, "train_seed": TRAIN_SEED,
+                  "brands": list(TRAIN_BRANDS), "heldout_brands": list(HELDOUT_BRANDS),
+                  "heldout_damage": HELDOUT_DAMAGE, "damaged_p": TRAIN_DAMAGED_P, "misplaced_p": TRAIN_MISPLACED_P,
+                  "image_size": list(cfg.input_size), "render_s": round(t_render, 1), "workers": workers}
+    (out / "metrics.json").write_text(json.dumps(m, indent=1) + "\n")
+    write_parts_card(out / "MODEL_CARD.md", m)
+    return m
+
+
+def write_parts_card(path: Path, m: dict[str, Any]) -> None:
+    """MODEL_CARD.md of a parts model from its metrics (``train`` output)."""
+    c, p = m["config"], m["parts"]
+    last = m["history"][-1] if m["history"] else {}
+    w, h = c["input_size"]
+    inputs = (f"`rgb` (1, 3, {h}, {w}) 0-255 and `xyz` (1, 3, {h}, {w}) (back-projected depth, centred on the "
+              "median point, / 0.25 m)" if c["modalities"] == "rgbxyz" else f"`rgb` (1, 3, {h}, {w}) 0-255")
+    cam = ("the monocular top camera (`top/`)" if p["view"] == "top"
+           else "the 45-degree D405-like RGB-D camera (`rgbd/`)")
+    path.write_text(f"""# masknet.onnx — HDD part segmentation, `{p['variant']}` variant (MaskNet {c['name']})
+
+- **Task**: instance masks of the 12 hard-drive part classes ({', '.join(c['class_names'])}) in frames of {cam}.
+  Inputs: {inputs}; any frame is resized to the input size. Decode with `cellsight.segment.masknet.infer`
+  (`MaskNetSegmenter(folder).segment(frame)`); used by `cellsight disassembly analyze` (parts in the predicates).
+- **Architecture**: MaskNet {c['name']} (ViT d = {c['dim']}, {c['depth']} layers, patch {c['patch']}, modalities
+  {c['modalities']}, fusion {c['fusion']}, DAN {'on' if c['dan'] else 'off'}); {m['params'] / 1e6:.2f} M parameters;
+  ONNX {m['onnx_bytes'] / 1e6:.1f} MB.
+- **Data**: {p['drives']} simulated drives of seed {p['train_seed']} ({m['train_frames']} training + {m['val_frames']}
+  validation frames, the last 10 %), rendered at {p['image_size'][0]} x {p['image_size'][1]}; brands
+  {', '.join(p['brands'])}; all six stages, flat and tilted table; damaged (missing part) p = {p['damaged_p']},
+  removed part on top p = {p['misplaced_p']}. Held out for `cellsight bench disassembly-parts`: brands
+  {', '.join(p['heldout_brands'])} and the damage setting `{p['heldout_damage']}` (bent lid).
+  Augmentation: horizontal flip p = 0.5, colour jitter +-15 %, depth noise sigma 0.01 m (rgbxyz).
+- **Training**: `cellsight train parts --variant {p['variant']} --drives {p['drives']} --epochs {m['epochs']}`:
+  SGD momentum {m['momentum']} (Nesterov), weight decay {m['weight_decay']}, lr {m['lr0']} -> {m['lrf']}, batch
+  {m['batch']}, {m['epochs_run']} epochs run, seed {m['seed']}, torch {m['torch']}, CPU; rendering {p['render_s']} s +
+  training {m['train_s'] / 60:.1f} min, {m['date']}.
+- **Validation** (last epoch, IoU 0.6): F1 {last.get('val_f1', float('nan'))}, mean best mask IoU
+  {last.get('val_mean_iou', float('nan'))}. Held-out COCO mask AP: `cellsight bench disassembly-parts`
+  (BENCHMARKS.md).
+- **ONNX parity** with PyTorch: max abs difference {m['onnx_torch_max_abs_diff']:.2e}.
+- **Limits**: simulated drives only; not evaluated on real images.
+""")
