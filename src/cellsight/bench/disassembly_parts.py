@@ -3,8 +3,9 @@ mask AP, AP50, AP75, AP_s / AP_m / AP_l, COCO scale 0-100) on held-out simulated
 damaged / occluded drives reported separately (the paper's Fig. 7).
 
 Held out from training (``train/parts.py``): drives of ``EVAL_SEED`` (never rendered for training), brands
-``HELDOUT_BRANDS`` (brand_f, brand_g) only, damaged with p = 0.3 (a bent lid on lid_on drives: the held-out
-damage setting; a missing part at lid_off .. no_head_stack) and a removed part lying on top with p = 0.3. Frames
+``HELDOUT_BRANDS`` (brand_f, brand_g) only, damaged with p = 0.4 (a bent lid on lid_on drives: the held-out
+damage setting; a missing part at lid_off .. no_head_stack) and a removed part lying on top with p = 0.4 (stages
+after lid_off). Drive i is at stage ``STAGES[i % 6]`` so every stage is equally represented. Frames
 are rendered at 1024 x 768 (the issue's 1024-px image) and the model resizes them; masks are scored at 1024 x 768.
 Ground truth: every part instance with >= 50 visible pixels (``segment.data.MIN_PIXELS``), as in training.
 
@@ -27,8 +28,8 @@ from cellsight.core.errors import InputError, UsageError
 from cellsight.train.parts import HELDOUT_BRANDS, HELDOUT_DAMAGE, VARIANTS, check_variant
 
 EVAL_SEED = 540_000
-EVAL_DAMAGED_P = 0.3
-EVAL_MISPLACED_P = 0.3
+EVAL_DAMAGED_P = 0.4
+EVAL_MISPLACED_P = 0.4
 EVAL_IMAGE_SIZE = (1024, 768)
 DRIVES, QUICK_DRIVES = 60, 12
 PAPER = {"Mask-RCNN R101": 41.2, "MobV1-RCNN": 56.2, "Cas-RCNN R101": 61.3}
@@ -80,7 +81,10 @@ def _table(m: dict[str, Any]) -> dict[str, Any]:
 def render_eval(out: Path, n: int, view: str, image_size: tuple[int, int] = EVAL_IMAGE_SIZE,
                 progress: Callable[[Iterable[Any], int, str], Iterable[Any]] | None = None) -> list[Path]:
     """Held-out drives ``out/scenes/drive_NNNNN`` (only ``view`` rendered; kept for a rerun)."""
+    from dataclasses import replace
+
     from cellsight.sim.scenes.hdd import write_hdd_scene
+    from cellsight.sim.scenes.hdd_parts import STAGES
 
     cfg = eval_scene_config(image_size)
     scenes = []
@@ -88,15 +92,18 @@ def render_eval(out: Path, n: int, view: str, image_size: tuple[int, int] = EVAL
     for i in it:
         p = out / "scenes" / f"drive_{i:05d}"
         if not (p / "gt.json").is_file() or not (p / view).is_dir():
-            write_hdd_scene(p, EVAL_SEED, i, cfg, views=(view,))
+            write_hdd_scene(p, EVAL_SEED, i, replace(cfg, stages=(STAGES[i % len(STAGES)],)), views=(view,))
         scenes.append(p)
     return scenes
 
 
 def run(out: str | Path, model: str | Path | None = None, variant: str | None = None, drives: int = DRIVES,
         quick: bool = False, image_size: tuple[int, int] = EVAL_IMAGE_SIZE,
-        progress: Callable[[Iterable[Any], int, str], Iterable[Any]] | None = None) -> dict[str, Any]:
-    """Render, segment and score; returns the summary (also the caller's summary.json). APs on COCO's 0-100."""
+        progress: Callable[[Iterable[Any], int, str], Iterable[Any]] | None = None,
+        segmenter: Any = None) -> dict[str, Any]:
+    """Render, segment and score; returns the summary (also the caller's summary.json). APs on COCO's 0-100.
+    ``segmenter`` (anything with ``segment(frame) -> Instances`` in the 12 model classes) replaces the model's
+    MaskNetSegmenter: other backends, or an oracle in the tests."""
     from cellsight.core.frame import load_frame
     from cellsight.segment.data import HDD_PARTS, load_sample
     from cellsight.segment.masknet.infer import MaskNetSegmenter
@@ -110,7 +117,7 @@ def run(out: str | Path, model: str | Path | None = None, variant: str | None = 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     scenes = render_eval(out, n, view, image_size, progress)
-    seg = MaskNetSegmenter(folder)
+    seg = MaskNetSegmenter(folder) if segmenter is None else segmenter
     names = HDD_PARTS.names
     preds, gts, meta, ms = [], [], [], []
     it: Iterable[Path] = scenes if progress is None else progress(scenes, len(scenes), "segmenting")
@@ -151,10 +158,11 @@ def run(out: str | Path, model: str | Path | None = None, variant: str | None = 
               if any((g[1] == c).any() for g in gts)]
     plots = [str(draw_pr_curves(out / "pr_curves.png", curves, f"Parts ({variant}), mask IoU 0.5, held-out"))
              ] if curves else []
+    in_size = list(seg.config.input_size) if hasattr(seg, "config") else None
     return {"benchmark": "disassembly-parts", "variant": variant, "view": view, "model": str(folder),
             "drives": n, "quick": quick, "seed": EVAL_SEED, "brands": list(HELDOUT_BRANDS),
             "damaged_p": EVAL_DAMAGED_P, "misplaced_p": EVAL_MISPLACED_P, "heldout_damage": HELDOUT_DAMAGE,
-            "image_size": list(image_size), "model_input_size": list(seg.config.input_size),
+            "image_size": list(image_size), "model_input_size": in_size,
             "gt_instances": int(sum(len(g[1]) for g in gts)), "scale": "COCO 0-100", **_table(overall),
             "per_class": per_class, "subsets": subsets, "by_stage": by_stage, "by_brand": by_brand,
             "ms_per_image_median": round(float(np.median(ms)), 1), "ms_per_image_max": round(float(np.max(ms)), 1),

@@ -154,6 +154,36 @@ def test_bench_summary_keys_and_scales(models, tmp_path):
     assert len(gts) == 3 and {g["brand"] for g in gts} <= {"brand_f", "brand_g"}
 
 
+class Oracle:
+    """Segments a bench frame by reading its own ground truth (frame meta gives the scene index)."""
+
+    def __init__(self, root: Path, view: str, drop_class: int | None = None):
+        self.root, self.view, self.drop = root, view, drop_class
+
+    def segment(self, frame):
+        from cellsight.core.instances import Instances, masks_to_boxes
+        from cellsight.segment.data import HDD_PARTS, load_sample
+
+        s = load_sample(self.root / "scenes" / f"drive_{frame.meta['scene_index']:05d}" / self.view,
+                        HDD_PARTS.class_map)
+        keep = s.class_ids != self.drop
+        m = s.masks[keep]
+        return Instances(masks_to_boxes(m), masks=m, scores=np.full(len(m), 0.9, np.float32),
+                         class_ids=s.class_ids[keep])
+
+
+def test_bench_scores_ground_truth_as_100(models, tmp_path):
+    """The scoring path itself: ground truth fed back as predictions scores 100 everywhere; dropping the base
+    class leaves its AP at 0 and the others at 100."""
+    out = tmp_path / "oracle"
+    s = run_bench(out, models["rgb"], "rgb", drives=6, image_size=(256, 192), segmenter=Oracle(out, "top"))
+    assert s["mask_ap"] == s["ap50"] == s["ap75"] == 100.0
+    assert all(v["ap"] in (None, 100.0) for v in s["per_class"].values()) and s["per_class"]["base"]["ap"] == 100
+    s = run_bench(out, models["rgb"], "rgb", drives=6, image_size=(256, 192), segmenter=Oracle(out, "top", 0))
+    assert s["per_class"]["base"]["ap"] == 0.0 and 0 < s["mask_ap"] < 100
+    assert all(v["ap"] in (None, 100.0) for k, v in s["per_class"].items() if k != "base")
+
+
 def test_bad_model_folders_and_variants(models, tmp_path):
     with pytest.raises(InputError, match="no such parts model folder"):
         load_parts_model(tmp_path / "missing")
