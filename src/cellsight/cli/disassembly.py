@@ -78,13 +78,13 @@ def analyze(
 ) -> None:
     """All detectors on one scene, merged into one predicate document (predicates.json)."""
     from cellsight.cells.disassembly.gaps import GapConfig
-    from cellsight.cells.disassembly.parts import load_parts_model
+    from cellsight.cells.disassembly.parts import cached_parts_model
     from cellsight.cells.disassembly.predicates import AnalyzeConfig, analyze, load_scene
 
     if no_parts and parts_model:
         raise UsageError("--no-parts and --parts-model exclude each other")
     for p in parts_model or []:
-        load_parts_model(p)  # a bad folder fails before the scene is read
+        cached_parts_model(p)  # a bad folder fails before the scene is read (analyze reuses the session)
     models = () if no_parts else (tuple(parts_model) if parts_model else None)
     rgbd, top = load_scene(scene)
     doc = analyze(rgbd, top, AnalyzeConfig(gaps=GapConfig(clusterer=clusterer), parts_models=models))

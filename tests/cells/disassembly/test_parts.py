@@ -133,6 +133,54 @@ def test_predicates_top_parts_lifted_through_pixel_map(models, scene):
     assert doc["parts_models"][0]["image"] == "rgbd" and all(p["image"] == "rgbd" for p in doc["parts"])
 
 
+class FrameOracle:
+    """Ground-truth part masks of one frame folder as predictions (any frame given)."""
+
+    def __init__(self, frame_dir: Path):
+        from cellsight.segment.masknet.config import MaskNetConfig
+
+        self.frame_dir, self.config = frame_dir, MaskNetConfig(class_names=tp.HDD_PARTS.names)
+
+    def segment(self, frame):
+        from cellsight.core.instances import Instances, masks_to_boxes
+        from cellsight.segment.data import load_sample
+
+        s = load_sample(self.frame_dir, tp.HDD_PARTS.class_map)
+        return Instances(masks_to_boxes(s.masks), masks=s.masks, scores=np.ones(len(s), np.float32),
+                         class_ids=s.class_ids)
+
+
+def test_part_centres_in_3d_match_exact_depth(scene):
+    """With the true masks, the 3-D centre lifted through the kNN pixel map (top frame) lies within a few mm of the
+    one from the top camera's exact depth, and the RGB-D frame's centres are the mask's own back-projected depth."""
+    import cv2
+
+    from cellsight.cells.disassembly.parts import PartsModel, detect_parts
+    from cellsight.cells.disassembly.pixel3d import fit_pixel_map
+    from cellsight.core.geometry import backproject_depth, transform_points
+
+    rgbd, top = load_scene(scene)
+    P = transform_points(rgbd.T_world_camera, rgbd.xyz()[rgbd.valid_depth()])
+    pmap = fit_pixel_map(P, top.intrinsics, top.T_world_camera)
+    parts = detect_parts(PartsModel(scene / "top", "rgb", FrameOracle(scene / "top")), top, "top", pmap)
+    depth = cv2.imread(str(scene / "top" / "depth_gt.png"), cv2.IMREAD_UNCHANGED).astype(np.float32) * 1e-4
+    xyz_w = transform_points(top.T_world_camera, backproject_depth(depth, top.intrinsics).reshape(-1, 3))
+    errs = {}
+    for p in parts:
+        m = decode_mask(p["mask"]).reshape(-1)
+        ref = np.median(xyz_w[m & (depth.reshape(-1) > 0)], axis=0)
+        if "center_world_m" in p:
+            errs[p["class"]] = np.linalg.norm(np.array(p["center_world_m"]) - ref) * 1000
+    assert len(parts) >= 5 and len(errs) == len(parts)
+    # The base's walls and floor are partly unseen by the 45-degree camera: its centre is over the part it sees.
+    assert errs.pop("base") < 30.0 and max(errs.values()) < 3.0, errs
+    parts = detect_parts(PartsModel(scene / "rgbd", "rgbxyz", FrameOracle(scene / "rgbd")), rgbd, "rgbd")
+    xyz = rgbd.xyz()
+    for p in parts:
+        m = decode_mask(p["mask"]) & rgbd.valid_depth()
+        assert np.allclose(p["center_camera_m"], np.median(xyz[m], axis=0), atol=1e-5)
+
+
 def test_predicates_without_parts_model_keep_parts_absent(scene):
     rgbd, top = load_scene(scene)
     doc = analyze(rgbd, top, AnalyzeConfig(parts_models=(), screws=False))

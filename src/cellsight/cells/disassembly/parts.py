@@ -7,7 +7,9 @@ lists those present.
 
 3-D centres: the median of the part's mask pixels in 3-D, from the frame's own depth (RGB-D frame) or through the
 pixel -> 3-D map (top frame, at most ``MAX_LIFT_PX`` mask pixels sampled evenly). The median of the pixels, not the
-pixel at the 2-D centroid: the centroid of an annulus (platter, clamp) lies in its hole.
+pixel at the 2-D centroid: the centroid of an annulus (platter, clamp) lies in its hole. On the top frame only the
+mask pixels the RGB-D camera also sees are lifted, so a large part partly hidden from it (the base's walls and floor)
+gets the centre of its seen portion (tests: small parts within 3 mm of the exact depth's, the base within 30 mm).
 """
 
 from __future__ import annotations
