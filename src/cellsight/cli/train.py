@@ -115,6 +115,8 @@ def parts(
     batch: int = typer.Option(8, "--batch", min=1),
     size: str = typer.Option("512x384", "--size", help="Model input (and training render) size WxH, multiples "
                              "of 32."),
+    render_size: str = typer.Option(None, "--render-size", help="Render the drives at WxH instead of --size "
+                                    "(resized for training as at inference)."),
     time_limit: float | None = typer.Option(45.0, "--time-limit", min=0.1,
                                             help="Minutes of training (rendering not counted); the learning rate "
                                                  "anneals by elapsed time too."),
@@ -128,15 +130,22 @@ def parts(
 
     check_variant(variant)
     out = out or Path(f"models_out/parts_{variant}")
-    try:
-        w, h = (int(v) for v in size.lower().split("x"))
-    except ValueError:
-        raise UsageError(f"--size must be WxH (e.g. 512x384), got {size!r}") from None
+    def wxh(text: str, name: str) -> tuple[int, int]:
+        try:
+            w, h = (int(v) for v in text.lower().split("x"))
+        except ValueError:
+            raise UsageError(f"{name} must be WxH (e.g. 512x384), got {text!r}") from None
+        if w < 32 or h < 32:
+            raise UsageError(f"{name} must be at least 32x32, got {text!r}")
+        return w, h
+
+    in_size = wxh(size, "--size")
+    rsize = wxh(render_size, "--render-size") if render_size else None
     _need_torch()
     from cellsight.train.parts import train
 
-    m = train(out, variant, drives, epochs, batch=batch, input_size=(w, h), time_limit_min=time_limit,
-              resume=resume, seed=seed, workers=workers, progress=progress, log=say)
+    m = train(out, variant, drives, epochs, batch=batch, input_size=in_size, time_limit_min=time_limit,
+              resume=resume, seed=seed, workers=workers, render_size=rsize, progress=progress, log=say)
     last = m["history"][-1]
     say(f"wrote {out}/masknet.onnx ({variant}, {m['params'] / 1e6:.2f} M parameters, {m['onnx_bytes'] / 1e6:.1f} MB; "
         f"rendering {m['parts']['render_s']:.0f} s + training {m['train_s'] / 60:.1f} min): validation F1 "

@@ -119,12 +119,14 @@ def simulate_drives(root: str | Path, n: int, variant: str, image_size: tuple[in
 def train(out_dir: str | Path, variant: str = "rgb", drives: int = DEFAULT_DRIVES, epochs: int = DEFAULT_EPOCHS,
           batch: int = 8, input_size: tuple[int, int] = DEFAULT_INPUT_SIZE,
           time_limit_min: float | None = DEFAULT_TIME_LIMIT_MIN, resume: bool = False, seed: int = 0,
-          workers: int = 2, model_config: MaskNetConfig | None = None, progress: Callable | None = None,
-          log: Callable = print) -> dict[str, Any]:
+          workers: int = 2, model_config: MaskNetConfig | None = None, render_size: tuple[int, int] | None = None,
+          progress: Callable | None = None, log: Callable = print) -> dict[str, Any]:
     """Simulate ``drives`` training drives under ``out_dir/data``, train MaskNet on them (validation: the last
     10 % of the drives) and write ``masknet.onnx``, ``masknet.json``, ``metrics.json`` (with a ``parts`` entry: the
     split) and a parts MODEL_CARD.md into ``out_dir``. ``model_config`` replaces the lite base (tests use a tiny
-    one); its input size is replaced by ``input_size``. Returns the metrics."""
+    one); its input size is replaced by ``input_size``. ``render_size`` (W, H) renders the drives at another size
+    than the input (the dataset then resizes them as inference does; memory grows with its area). Returns the
+    metrics."""
     from cellsight.train.masknet import train as train_masknet
 
     view, _ = check_variant(variant)
@@ -134,7 +136,8 @@ def train(out_dir: str | Path, variant: str = "rgb", drives: int = DEFAULT_DRIVE
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
-    frames = simulate_drives(out / "data", drives, variant, cfg.input_size, TRAIN_SEED, workers, progress)
+    rsize = tuple(render_size) if render_size else cfg.input_size
+    frames = simulate_drives(out / "data", drives, variant, rsize, TRAIN_SEED, workers, progress)
     t_render = time.time() - t0
     log(f"{len(frames)} {view} frames rendered or reused in {t_render:.0f} s "
         f"({t_render / max(drives, 1):.2f} s per drive)")
@@ -143,7 +146,7 @@ def train(out_dir: str | Path, variant: str = "rgb", drives: int = DEFAULT_DRIVE
     m["parts"] = {"variant": variant, "view": view, "drives": drives, "train_seed": TRAIN_SEED,
                   "brands": list(TRAIN_BRANDS), "heldout_brands": list(HELDOUT_BRANDS),
                   "heldout_damage": HELDOUT_DAMAGE, "damaged_p": TRAIN_DAMAGED_P, "misplaced_p": TRAIN_MISPLACED_P,
-                  "image_size": list(cfg.input_size), "render_s": round(t_render, 1), "workers": workers}
+                  "image_size": list(rsize), "render_s": round(t_render, 1), "workers": workers}
     (out / "metrics.json").write_text(json.dumps(m, indent=1) + "\n")
     write_parts_card(out / "MODEL_CARD.md", m)
     return m
