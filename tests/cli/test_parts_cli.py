@@ -63,11 +63,13 @@ def test_analyze_with_parts_model(model, scene, tmp_path, capsys):
 
 def test_bench_quick_summary(model, tmp_path, capsys):
     out = tmp_path / "bench"
-    rc, o, e = run(capsys, ["bench", "disassembly-parts", "--model", str(model), "--drives", "1", "--out", str(out)])
+    rc, o, e = run(capsys, ["bench", "disassembly-parts", "--model", str(model), "--drives", "1", "--out", str(out),
+                            "--conf", "0.05"])
     assert rc == 0, o + e
     s = json.loads((out / "summary.json").read_text())
     assert {"mask_ap", "ap50", "ap75", "ap_s", "ap_m", "ap_l", "per_class", "subsets"} <= set(s)
     assert s["variant"] == "rgbxyz" and s["image_size"] == [1024, 768] and 0 <= s["mask_ap"] <= 100
+    assert s["conf"] == 0.05
     assert "ms per 1024x768 image" in o and "per class AP" in o
 
 

@@ -100,10 +100,11 @@ def render_eval(out: Path, n: int, view: str, image_size: tuple[int, int] = EVAL
 def run(out: str | Path, model: str | Path | None = None, variant: str | None = None, drives: int = DRIVES,
         quick: bool = False, image_size: tuple[int, int] = EVAL_IMAGE_SIZE,
         progress: Callable[[Iterable[Any], int, str], Iterable[Any]] | None = None,
-        segmenter: Any = None) -> dict[str, Any]:
+        segmenter: Any = None, conf: float | None = None) -> dict[str, Any]:
     """Render, segment and score; returns the summary (also the caller's summary.json). APs on COCO's 0-100.
     ``segmenter`` (anything with ``segment(frame) -> Instances`` in the 12 model classes) replaces the model's
-    MaskNetSegmenter: other backends, or an oracle in the tests."""
+    MaskNetSegmenter: other backends, or an oracle in the tests. ``conf`` overrides the model's score threshold
+    (COCO AP rewards a low one, e.g. 0.05; the default keeps the model's own, as `analyze` runs it)."""
     from cellsight.core.frame import load_frame
     from cellsight.segment.data import HDD_PARTS, load_sample
     from cellsight.segment.masknet.infer import MaskNetSegmenter
@@ -117,7 +118,7 @@ def run(out: str | Path, model: str | Path | None = None, variant: str | None = 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     scenes = render_eval(out, n, view, image_size, progress)
-    seg = MaskNetSegmenter(folder) if segmenter is None else segmenter
+    seg = MaskNetSegmenter(folder, conf=conf) if segmenter is None else segmenter
     names = HDD_PARTS.names
     preds, gts, meta, ms = [], [], [], []
     it: Iterable[Path] = scenes if progress is None else progress(scenes, len(scenes), "segmenting")
@@ -159,10 +160,11 @@ def run(out: str | Path, model: str | Path | None = None, variant: str | None = 
     plots = [str(draw_pr_curves(out / "pr_curves.png", curves, f"Parts ({variant}), mask IoU 0.5, held-out"))
              ] if curves else []
     in_size = list(seg.config.input_size) if hasattr(seg, "config") else None
+    used_conf = seg.decode_config.conf if hasattr(seg, "decode_config") else None
     return {"benchmark": "disassembly-parts", "variant": variant, "view": view, "model": str(folder),
             "drives": n, "quick": quick, "seed": EVAL_SEED, "brands": list(HELDOUT_BRANDS),
             "damaged_p": EVAL_DAMAGED_P, "misplaced_p": EVAL_MISPLACED_P, "heldout_damage": HELDOUT_DAMAGE,
-            "image_size": list(image_size), "model_input_size": in_size,
+            "image_size": list(image_size), "model_input_size": in_size, "conf": used_conf,
             "gt_instances": int(sum(len(g[1]) for g in gts)), "scale": "COCO 0-100", **_table(overall),
             "per_class": per_class, "subsets": subsets, "by_stage": by_stage, "by_brand": by_brand,
             "ms_per_image_median": round(float(np.median(ms)), 1), "ms_per_image_max": round(float(np.max(ms)), 1),

@@ -190,14 +190,15 @@ def register_bench(bench_app: typer.Typer) -> None:
         variant: str = typer.Option(None, "--variant", help="rgb | rgbxyz (default: the model's own; rgb)."),
         drives: int = typer.Option(60, "--drives", min=1, help="Held-out simulated drives."),
         quick: bool = typer.Option(False, "--quick", help="12 drives instead of --drives."),
+        conf: float = typer.Option(None, "--conf", min=0.0, max=1.0, help="Score threshold (default: the model's)."),
     ) -> None:
         """HDD paper Table 1: part mask AP / AP50 / AP75 / AP_s,m,l (0-100) on held-out brands and damage."""
         from cellsight.bench.disassembly_parts import PAPER, run
 
-        s = run(out, model, variant, drives, quick, progress=progress)
+        s = run(out, model, variant, drives, quick, progress=progress, conf=conf)
         write_json(s, out / "summary.json")
         say(f"{s['drives']} held-out drives ({', '.join(s['brands'])}; {s['gt_instances']} part instances), "
-            f"{s['variant']} model {s['model']}")
+            f"{s['variant']} model {s['model']}, score threshold {s['conf']}")
 
         def f(v: float | None) -> str:
             return "   -" if v is None else f"{v:5.1f}"
