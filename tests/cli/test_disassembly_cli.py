@@ -235,7 +235,7 @@ def test_gaps_needs_out(scene, capsys):
 
 def test_analyze_round_trip(scene, tmp_path, capsys):
     out = tmp_path / "predicates.json"
-    rc, o, e = run(capsys, ["disassembly", "analyze", str(scene), "--out", str(out)])
+    rc, o, e = run(capsys, ["disassembly", "analyze", str(scene), "--out", str(out), "--no-parts"])
     assert rc == 0, o + e
     doc = json.loads(out.read_text())
     assert doc["format"] == "cellsight-hdd-predicates/1" and doc["version"] == 1 and doc["status"] == "ok"

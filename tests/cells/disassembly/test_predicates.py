@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from cellsight.bench.disassembly_gaps import match_gaps
-from cellsight.cells.disassembly.predicates import FORMAT, analyze, load_scene
+from cellsight.cells.disassembly.predicates import FORMAT, AnalyzeConfig, analyze, load_scene
 from cellsight.core.errors import InputError
 from cellsight.core.geometry import transform_points
 from cellsight.io.rle import decode_mask
@@ -17,7 +17,7 @@ from cellsight.io.rle import decode_mask
 
 @pytest.fixture(scope="module")
 def doc(bay_tilted) -> dict:
-    return analyze(bay_tilted.rgbd, bay_tilted.top)
+    return analyze(bay_tilted.rgbd, bay_tilted.top, AnalyzeConfig(parts_models=()))  # parts: test_parts.py
 
 
 def test_document_layout(doc, bay_tilted):
