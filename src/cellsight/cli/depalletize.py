@@ -78,17 +78,22 @@ def run(
     layers_to_clear: int | None = typer.Option(None, "--layers-to-clear", min=1, help="Stop after N layers."),
     scale: float = typer.Option(1.0, "--scale", min=0.1, max=1.0, help="Image scale (1 = 1280x960)."),
     calib_error_mm: float = typer.Option(0.0, "--calib-error-mm", min=0.0, help="Inject hand-eye error."),
+    segmenter: str = typer.Option("depth", "--segmenter",
+                                  help="Segmentation backend: depth | masknet | masknet:MODEL_DIR."),
 ) -> None:
     """Empty simulated pallets: capture, plan, pick, platform, conveyor; log every pick and summarise."""
     from cellsight.cells.depalletize.loop import LoopConfig, run_pallet, summarize
+    from cellsight.cells.depalletize.pipeline import PlanConfig
     from cellsight.cli.sim import parse_range
     from cellsight.core.errors import InputError, UsageError
+    from cellsight.segment import get_segmenter
     from cellsight.sim.scenes.pallet import PalletConfig, make_pallet_scene
 
     if not sim:
         raise UsageError("only the simulated loop exists so far: pass --sim")
     names = _lengths(length)
     lay, tp = parse_range(layers, "layers", 0, 40), parse_range(top, "top", 0, 16)
+    get_segmenter(segmenter)  # a bad name or model folder fails here, before anything is written
     try:
         out.mkdir(parents=True, exist_ok=True)
         log = (out / "picks.jsonl").open("w")
@@ -99,11 +104,13 @@ def run(
         for i in progress(range(pallets), pallets, "pallets"):
             cfg = PalletConfig(length_class=names[i % len(names)], layers=lay, top_remaining=tp, image_scale=scale)
             ps = make_pallet_scene(seed, i, cfg)
-            r = run_pallet(ps, LoopConfig(layers_to_clear=layers_to_clear, calib_error_mm=calib_error_mm), i,
+            lc = LoopConfig(plan=PlanConfig(segmenter=segmenter), layers_to_clear=layers_to_clear,
+                            calib_error_mm=calib_error_mm)
+            r = run_pallet(ps, lc, i,
                            on_record=lambda rec: log.write(json.dumps(rec) + "\n"))
             runs.append(r)
     s = summarize(runs, names[0] if len(names) == 1 else None)
-    s.update({"seed": seed, "lengths": list(names), "image_scale": scale})
+    s.update({"seed": seed, "lengths": list(names), "image_scale": scale, "segmenter": segmenter})
     write_json(s, out / "summary.json")
     e = s["grasp_err_mm"]
     rate = "n/a" if s["success_rate"] is None else f"{s['success_rate']:.1%}"
