@@ -26,6 +26,33 @@ LAYER_TOL_M = 0.03
 class PlanConfig:
     segmenter: str = "depth"
     grasp: GraspConfig = field(default_factory=GraspConfig)
+    #: Learned masks are trimmed to their own surface: pixels deeper than this below the mask's nearest surface
+    #: (a lower layer seen past the shaft's end or side; layers are 60 mm apart, a shaft's visible half 22 mm)
+    #: are dropped, then the largest 8-connected piece is kept. None: masks as the segmenter gives them.
+    depth_band_m: float | None = 0.03
+    depth_grow_m: float = 0.008  # ... and grown by up to this much within that band (a mask end short of the shaft's)
+
+
+def refine_with_depth(masks: np.ndarray, depth_m: np.ndarray, band_m: float, grow_px: int = 0) -> np.ndarray:
+    """(N, H, W) masks -> the pixels of each mask (grown by ``grow_px``) no deeper than its 5th-percentile depth +
+    ``band_m``, then the 8-connected piece that overlaps the original mask most."""
+    import cv2
+
+    out = np.zeros_like(masks)
+    finite = np.isfinite(depth_m)
+    kernel = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * grow_px + 1,) * 2) if grow_px else None
+    for k, m in enumerate(masks):
+        d = depth_m[m & finite]
+        if not len(d):
+            continue
+        area = cv2.dilate(m.astype(np.uint8), kernel).astype(bool) if grow_px else m
+        keep = area & finite & (depth_m <= np.percentile(d, 5) + band_m)
+        n, lab = cv2.connectedComponents(keep.astype(np.uint8), connectivity=8)
+        if n > 1:
+            best = np.bincount(lab[m & keep], minlength=n)[1:]
+            if best.any():
+                out[k] = lab == 1 + int(np.argmax(best))
+    return out
 
 
 @dataclass
@@ -91,6 +118,11 @@ def plan_frame(frame: RGBDFrame, config: PlanConfig | None = None, T_robot_camer
     config = config or PlanConfig()
     t0 = time.perf_counter()
     inst = get_segmenter(config.segmenter).segment(frame)
+    if config.depth_band_m is not None and len(inst) and config.segmenter != "depth" and frame.depth_m is not None:
+        grow = max(1, round(config.depth_grow_m * frame.intrinsics.fx / float(np.nanmedian(frame.depth_m))))
+        inst = Instances.from_masks(refine_with_depth(inst.masks, frame.depth_m, config.depth_band_m, grow),
+                                    scores=inst.scores, class_ids=inst.class_ids, data=inst.data)
+        inst = inst[np.flatnonzero(inst.masks.any((1, 2)))]
     t1 = time.perf_counter()
     up = up_from_handeye(T_robot_camera)
     grasps: list[GraspEstimate] = []
