@@ -36,6 +36,11 @@ PAPER = {"Mask-RCNN R101": 41.2, "MobV1-RCNN": 56.2, "Cas-RCNN R101": 61.3}
 TARGETS = {"mask_ap": 70.0, "ms_per_1024px_image": 300.0}
 
 
+#: COCO AP is computed over all detections down to this score (as `bench masknet` does); the model's own threshold
+#: is for the predicates.
+AP_CONF = 0.01
+
+
 def eval_scene_config(image_size: tuple[int, int] = EVAL_IMAGE_SIZE, sensor: str = "d405") -> Any:
     from cellsight.sim.scenes.hdd import HddConfig
 
@@ -100,11 +105,11 @@ def render_eval(out: Path, n: int, view: str, image_size: tuple[int, int] = EVAL
 def run(out: str | Path, model: str | Path | None = None, variant: str | None = None, drives: int = DRIVES,
         quick: bool = False, image_size: tuple[int, int] = EVAL_IMAGE_SIZE,
         progress: Callable[[Iterable[Any], int, str], Iterable[Any]] | None = None,
-        segmenter: Any = None, conf: float | None = None) -> dict[str, Any]:
+        segmenter: Any = None, conf: float | None = AP_CONF) -> dict[str, Any]:
     """Render, segment and score; returns the summary (also the caller's summary.json). APs on COCO's 0-100.
     ``segmenter`` (anything with ``segment(frame) -> Instances`` in the 12 model classes) replaces the model's
-    MaskNetSegmenter: other backends, or an oracle in the tests. ``conf`` overrides the model's score threshold
-    (COCO AP rewards a low one, e.g. 0.05; the default keeps the model's own, as `analyze` runs it)."""
+    MaskNetSegmenter: other backends, or an oracle in the tests. ``conf``: lowest score kept (default ``AP_CONF``,
+    all detections as COCO scores them; None keeps the model's own threshold, as `analyze` runs it)."""
     from cellsight.core.frame import load_frame
     from cellsight.segment.data import HDD_PARTS, load_sample
     from cellsight.segment.masknet.infer import MaskNetSegmenter

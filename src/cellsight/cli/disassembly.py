@@ -190,7 +190,8 @@ def register_bench(bench_app: typer.Typer) -> None:
         variant: str = typer.Option(None, "--variant", help="rgb | rgbxyz (default: the model's own; rgb)."),
         drives: int = typer.Option(60, "--drives", min=1, help="Held-out simulated drives."),
         quick: bool = typer.Option(False, "--quick", help="12 drives instead of --drives."),
-        conf: float = typer.Option(None, "--conf", min=0.0, max=1.0, help="Score threshold (default: the model's)."),
+        conf: float = typer.Option(0.01, "--conf", min=0.0, max=1.0,
+                                   help="Lowest score kept for AP (COCO practice: all detections)."),
     ) -> None:
         """HDD paper Table 1: part mask AP / AP50 / AP75 / AP_s,m,l (0-100) on held-out brands and damage."""
         from cellsight.bench.disassembly_parts import PAPER, run
