@@ -10,7 +10,6 @@ each pair predicted by a fit made without it.
 from __future__ import annotations
 
 import csv
-import json
 import math
 import os
 from dataclasses import dataclass, field
@@ -198,15 +197,11 @@ def read_pairs_csv(path: str | os.PathLike[str]) -> tuple[np.ndarray, np.ndarray
 def load_handeye(path: str | os.PathLike[str]) -> np.ndarray:
     """T_robot_camera from a T.json written by ``cellsight calibrate points`` (or any JSON object with a 4x4
     ``T_robot_camera``). The pinv baseline's affine 3x3 is accepted as written; others must be rigid."""
+    from cellsight.core.files import read_json
     from cellsight.core.transforms import check_transform
 
     p = Path(path)
-    if not p.is_file():
-        raise InputError(f"{p}: no such hand-eye file (write one with `cellsight calibrate points`)")
-    try:
-        d = json.loads(p.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise ConfigError(f"{p}: not valid JSON ({e.__class__.__name__})") from None
+    d = read_json(p, "no such hand-eye file (write one with `cellsight calibrate points`)")
     if not isinstance(d, dict) or "T_robot_camera" not in d:
         raise ConfigError(f"{p}: no T_robot_camera field (expected the T.json of `cellsight calibrate points`)")
     try:

@@ -10,7 +10,6 @@ Every adapter raises ``HardwareError`` (exit code 4) for device failures, with o
 
 from __future__ import annotations
 
-import json
 import math
 import os
 from dataclasses import dataclass
@@ -124,13 +123,10 @@ def xyzrpy_from_pose(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 def load_gripper_camera(path: str | os.PathLike[str]) -> np.ndarray:
     """T_gripper_camera (eye-in-hand) from the T.json of ``cellsight calibrate handeye``."""
+    from cellsight.core.files import read_json
+
     p = Path(path)
-    if not p.is_file():
-        raise InputError(f"{p}: no such hand-eye file (write one with `cellsight calibrate handeye`)")
-    try:
-        d = json.loads(p.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise ConfigError(f"{p}: not valid JSON ({e.__class__.__name__})") from None
+    d = read_json(p, "no such hand-eye file (write one with `cellsight calibrate handeye`)")
     if not isinstance(d, dict) or "T_gripper_camera" not in d:
         raise ConfigError(f"{p}: no T_gripper_camera field (expected an eye_in_hand result of "
                           f"`cellsight calibrate handeye`)")

@@ -116,13 +116,10 @@ class RackState:
 
 
 def load_state(path: str | os.PathLike[str], rack: RackModel | None = None) -> RackState:
+    from cellsight.core.files import read_json
+
     p = Path(path)
-    if not p.is_file():
-        raise InputError(f"{p}: no such state file (see docs/hardware.md for the state.json format)")
-    try:
-        d = json.loads(p.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
-        raise ConfigError(f"{p}: not valid JSON ({e.__class__.__name__})") from None
+    d = read_json(p, "no such state file (see docs/hardware.md for the state.json format)")
     return RackState.from_json(d, rack, str(p))
 
 

@@ -118,22 +118,12 @@ class MaskNetSegmenter:
 
     def __init__(self, folder: str | os.PathLike[str] | None = None, conf: float | None = None,
                  threads: int | None = None):
-        import onnxruntime as ort
+        from cellsight.models.runtime import OnnxModel
 
         folder = Path(folder) if folder else SHIPPED
         self.config, dc, self.meta = load_model_config(folder)
         self.decode_config = dc if conf is None else DecodeConfig(conf, dc.iou_nms, dc.max_det, dc.pre_nms)
-        onnx = folder / "masknet.onnx"
-        if not onnx.is_file():
-            raise InputError(f"{onnx}: model file not found (train it with `cellsight train masknet`)")
-        opts = ort.SessionOptions()
-        opts.add_session_config_entry("session.intra_op.allow_spinning", "0")
-        if threads:
-            opts.intra_op_num_threads = threads
-        try:
-            self.session = ort.InferenceSession(str(onnx), opts, providers=["CPUExecutionProvider"])
-        except Exception as e:  # onnxruntime's own exception types
-            raise InputError(f"{onnx}: not a loadable ONNX model ({e.__class__.__name__})") from None
+        self.session = OnnxModel(folder / "masknet.onnx", threads).session
         self.inputs = [i.name for i in self.session.get_inputs()]
 
     def raw(self, frame: RGBDFrame) -> list[np.ndarray]:
