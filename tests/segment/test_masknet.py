@@ -239,3 +239,62 @@ def test_bench_masknet_scores_models_the_same_way(tiny_model, tmp_path):
     for r in s["models"].values():
         assert 0 <= r["precision"] <= 1 and 0 <= r["recall"] <= 1 and r["frames"] == 2
     assert (tmp_path / "b" / "pr_curves.png").is_file() and (tmp_path / "b" / "summary.json").is_file()
+
+
+def test_fine_tune_starts_from_the_checkpoint_and_keeps_its_config(tiny_model, pallet_frames, tmp_path):
+    import torch
+
+    from cellsight.train.masknet import train
+
+    out, _ = tiny_model
+    m = train(tmp_path / "ft", "lite", epochs=1, batch=1, lr0=1e-12, data_dirs=[pallet_frames],
+              init=out / "checkpoint.pt", log=lambda s: None)
+    assert m["config"]["input_size"] == [96, 64]  # the checkpoint's config, not the "lite" asked for
+    assert m["init"] == str(out / "checkpoint.pt") and len(m["init_history"]) >= 1
+    before = torch.load(out / "checkpoint.pt", weights_only=False)["model"]
+    after = torch.load(tmp_path / "ft" / "checkpoint.pt", weights_only=False)["model"]
+    params = [k for k in before if not k.endswith(("running_mean", "running_var", "num_batches_tracked"))]
+    assert max(float((before[k].float() - after[k].float()).abs().max()) for k in params) < 1e-6
+    assert "Fine-tuned" in (tmp_path / "ft" / "MODEL_CARD.md").read_text()
+    with pytest.raises(InputError):
+        train(tmp_path / "ft2", epochs=1, data_dirs=[pallet_frames], init=tmp_path / "none.pt", log=lambda s: None)
+    (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(InputError):
+        train(tmp_path / "ft3", epochs=1, data_dirs=[pallet_frames], init=tmp_path / "bad.pt", log=lambda s: None)
+
+
+def test_simulated_pallet_folder_is_never_reused_for_other_pallets(pallet_frames):
+    import json
+
+    from cellsight.train.masknet import simulate_pallets
+
+    assert json.loads((pallet_frames / "sim.json").read_text()) == {"seed": 7700, "scale": 0.25, "layers": [2, 3]}
+    assert len(simulate_pallets(pallet_frames, 1, 7700, scale=0.25, layers=(2, 3))) == 2  # same pallets: reused
+    for seed, layers in ((7701, (2, 3)), (7700, (1, 3))):
+        with pytest.raises(UsageError):
+            simulate_pallets(pallet_frames, 1, seed, scale=0.25, layers=layers)
+
+
+def test_ablation_bench_reuses_trained_variants_and_tabulates(tmp_path):
+    import json
+
+    from cellsight.bench.masknet_ablations import _trained, run, table
+    from cellsight.cli.train import parse_layers
+
+    f = tmp_path / "no_dan"
+    f.mkdir()
+    (f / "masknet.onnx").write_bytes(b"x")
+    (f / "metrics.json").write_text(json.dumps({"time_limit_min": 6.0, "train_frames": 320, "train_layers": [1, 10]}))
+    assert _trained(f, 6.0, 160, (1, 10))
+    assert not _trained(f, 5.0, 160, (1, 10)) and not _trained(f, 6.0, 80, (1, 10))
+    assert not _trained(f, 6.0, 160, (2, 10)) and not _trained(tmp_path / "full", 6.0, 160, (1, 10))
+    with pytest.raises(UsageError):
+        run(tmp_path, variants=("no_such",))
+    row = {"variant": "no_dan", "change": "x", "precision": 1, "recall": 0.5, "f1": 2 / 3, "map50": 0.7, "map": 0.6,
+           "ms_per_frame": 40.2, "params": 3_360_000, "epochs": 2}
+    t = table({"rows": [row]}).splitlines()
+    assert len(t) == 3 and t[2].startswith("| no_dan | x | 1.000 | 0.500 | 0.667 | 0.700 | 0.600 | 2 | 3.36 M | 40 |")
+    assert parse_layers("1:10") == (1, 10)
+    for bad in ("3:1", "0:2", "5", "a:b"):
+        with pytest.raises(UsageError):
+            parse_layers(bad)

@@ -12,6 +12,14 @@ from cellsight.core.errors import UsageError
 app = typer.Typer(help="Train the models we ship (PyTorch on the CPU; exported to ONNX).", no_args_is_help=True)
 
 
+def parse_layers(text: str) -> tuple[int, int]:
+    """``--layers MIN:MAX`` -> (MIN, MAX), or a one-line usage error."""
+    lo, sep, hi = text.partition(":")
+    if not (sep and lo.strip().isdigit() and hi.strip().isdigit() and 1 <= int(lo) <= int(hi)):
+        raise UsageError(f"--layers must be MIN:MAX with 1 <= MIN <= MAX, got {text!r}")
+    return int(lo), int(hi)
+
+
 def _need_torch() -> None:
     try:
         import torch  # noqa: F401
@@ -88,17 +96,27 @@ def masknet(
                                             help="Minutes of training: the learning rate anneals by elapsed time "
                                                  "too, and training stops when it is spent."),
     resume: bool = typer.Option(False, "--resume", help="Continue from OUT/checkpoint.pt."),
+    init: Path = typer.Option(None, "--init", help="Fine-tune: start from this checkpoint.pt's weights and config "
+                                                   "(fresh optimiser and schedule)."),
+    layers: str = typer.Option("1:10", "--layers", help="Layer range MIN:MAX of the simulated training pallets."),
+    train_seed: int = typer.Option(None, "--train-seed", help="Seed of the simulated training pallets "
+                                                              "(default 410000)."),
+    sim_data: Path = typer.Option(None, "--sim-data", help="Folder for the simulated pallets (default OUT/data); "
+                                                           "reused when it already holds the same pallets."),
+    lr0: float = typer.Option(0.01, "--lr0", min=1e-6, help="Peak learning rate (annealed to 0.0001)."),
     seed: int = typer.Option(0, "--seed"),
 ) -> None:
     """MaskNet instance segmentation (RGB + XYZ) on simulated camshaft pallets; lite trains in under an hour."""
     _need_torch()
     from cellsight.segment.data import PRESETS
-    from cellsight.train.masknet import train
+    from cellsight.train.masknet import TRAIN_SEED, train
 
     if preset not in PRESETS:
         raise UsageError(f"--preset must be one of {', '.join(PRESETS)}, got {preset!r}")
-    m = train(out, config, pallets, val, epochs=epochs, batch=batch, seed=seed, data_dirs=data or None,
-              preset=PRESETS[preset], resume=resume, time_limit_min=time_limit, progress=progress, log=say)
+    m = train(out, config, pallets, val, epochs=epochs, batch=batch, lr0=lr0, seed=seed, data_dirs=data or None,
+              preset=PRESETS[preset], resume=resume, time_limit_min=time_limit, layers=parse_layers(layers),
+              train_seed=TRAIN_SEED if train_seed is None else train_seed, sim_data=sim_data, init=init,
+              progress=progress, log=say)
     last = m["history"][-1]
     say(f"wrote {out}/masknet.onnx ({m['params'] / 1e6:.2f} M parameters, {m['train_s'] / 60:.1f} min): validation "
         f"F1 {last['val_f1']:.3f}, mean mask IoU {last['val_mean_iou']:.3f}; copy masknet.onnx, masknet.json, "

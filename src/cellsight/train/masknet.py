@@ -25,16 +25,27 @@ from cellsight.segment.masknet.config import MaskNetConfig, get_config
 
 TRAIN_SEED, VAL_SEED = 410_000, 420_000
 LENGTHS = ("short", "medium", "long")
-#: Simulated training pallets: fewer layers than the evaluation's (it holds out other layer counts).
-TRAIN_LAYERS = (2, 10)
+#: Simulated training pallets: fewer layers than the evaluation's (it holds out other layer counts). One layer is
+#: included: only then does the top layer lie on the pallet deck, which is what the last picks of a pallet see.
+TRAIN_LAYERS = (1, 10)
 MIN_VISIBLE = 0.5
 
 
 def simulate_pallets(root: Path, n: int, seed: int, scale: float = 0.5, layers: tuple[int, int] = TRAIN_LAYERS,
                      progress: Callable | None = None) -> list[Path]:
-    """Render ``n`` pallets (both stations) under ``root`` (kept: a second call reuses them); frame folders."""
+    """Render ``n`` pallets (both stations) under ``root`` (kept: a second call reuses them); frame folders.
+    ``root/sim.json`` records the seed, scale and layer range, so a folder is never reused for other pallets."""
     from cellsight.sim.scenes.pallet import PalletConfig, write_pallet_scene
 
+    root = Path(root)
+    manifest = {"seed": int(seed), "scale": float(scale), "layers": [int(layers[0]), int(layers[1])]}
+    mpath = root / "sim.json"
+    if mpath.is_file():
+        old = json.loads(mpath.read_text())
+        if old != manifest:
+            raise UsageError(f"{root} holds other simulated pallets ({old}), not {manifest}: choose another folder")
+    root.mkdir(parents=True, exist_ok=True)
+    mpath.write_text(json.dumps(manifest) + "\n")
     it = range(n) if progress is None else progress(range(n), n, f"simulating {n} pallets (seed {seed})")
     for i in it:
         p = root / f"pallet_{i:05d}"
@@ -139,11 +150,15 @@ def train(out_dir: str | Path, config: str | MaskNetConfig = "lite", n_train: in
           epochs: int = 12, batch: int = 8, lr0: float = 0.01, lrf: float = 0.0001, momentum: float = 0.937,
           weight_decay: float = 5e-4, seed: int = 0, data_dirs: list[Path] | None = None,
           preset: ClassPreset = PALLET, resume: bool = False, time_limit_min: float | None = None,
-          progress: Callable | None = None, log: Callable = print) -> dict[str, Any]:
+          layers: tuple[int, int] = TRAIN_LAYERS, train_seed: int = TRAIN_SEED, sim_data: Path | None = None,
+          init: Path | None = None, progress: Callable | None = None, log: Callable = print) -> dict[str, Any]:
     """Train, export ``out_dir/masknet.onnx`` + ``masknet.json`` + MODEL_CARD.md + metrics.json; returns metrics.
 
     ``data_dirs``: train on these labelled frame folders instead of simulating pallets (then validation is the
-    last 10 % of them)."""
+    last 10 % of them). Simulated pallets (``n_train`` of seed ``train_seed`` with ``layers`` layers) are rendered
+    into ``sim_data`` (default ``out_dir/data``) and reused by later runs, e.g. every ablation of a comparison.
+    ``init``: fine-tune, starting from the weights of a ``checkpoint.pt`` of an earlier run (its configuration is
+    used; the optimiser and the learning-rate schedule start afresh)."""
     import torch
 
     from cellsight.bench.depalletize import f1 as f1_score
@@ -152,6 +167,10 @@ def train(out_dir: str | Path, config: str | MaskNetConfig = "lite", n_train: in
     from cellsight.segment.masknet.model import build_masknet, count_parameters
 
     cfg = get_config(config) if isinstance(config, str) else config
+    init_state = None
+    if init is not None:
+        init_state = _load_checkpoint(Path(init))
+        cfg = MaskNetConfig.from_dict(init_state["config"])
     if cfg.class_names != preset.names:
         cfg = cfg.with_(class_names=preset.names)
     torch.manual_seed(seed)
@@ -165,14 +184,18 @@ def train(out_dir: str | Path, config: str | MaskNetConfig = "lite", n_train: in
         n_va = max(1, len(frames) // 10)
         tr_frames, va_frames = frames[:-n_va], frames[-n_va:]
     else:
-        tr_frames = simulate_pallets(out / "data" / "train", n_train, TRAIN_SEED, progress=progress)
-        va_frames = simulate_pallets(out / "data" / "val", n_val, VAL_SEED, progress=progress)
+        sim_root = Path(sim_data) if sim_data else out / "data"
+        tr_frames = simulate_pallets(sim_root / "train", n_train, train_seed, layers=layers, progress=progress)
+        va_frames = simulate_pallets(sim_root / "val", n_val, VAL_SEED, layers=layers, progress=progress)
     t_data = time.time() - t0
     ds = InstanceDataset(tr_frames, preset.class_map, size=cfg.input_size, augment=True, seed=seed, cache=True)
     va = InstanceDataset(va_frames, preset.class_map, size=cfg.input_size, augment=False, cache=True)
     log(f"{len(ds)} training frames, {len(va)} validation frames; config {cfg.name}")
 
     model = build_masknet(cfg)
+    if init_state is not None:
+        model.load_state_dict(init_state["model"])
+        log(f"fine-tuning from {init} (config {cfg.name}, trained {init_state.get('epoch', '?')} epochs)")
     opt = torch.optim.SGD(param_groups(model, weight_decay), lr=lr0, momentum=momentum, nesterov=True)
     steps_per_epoch = len(ds) // batch
     if steps_per_epoch < 1:
@@ -237,10 +260,13 @@ def train(out_dir: str | Path, config: str | MaskNetConfig = "lite", n_train: in
     metrics = {
         "config": json.loads(cfg.to_json()), "params": count_parameters(model), "onnx_bytes": onnx.stat().st_size,
         "onnx_torch_max_abs_diff": parity, "train_frames": len(ds), "val_frames": len(va),
-        "train_seed": TRAIN_SEED if not data_dirs else None, "val_seed": VAL_SEED if not data_dirs else None,
+        "train_seed": train_seed if not data_dirs else None, "val_seed": VAL_SEED if not data_dirs else None,
+        "train_layers": list(layers) if not data_dirs else None, "init": str(init) if init else None,
+        "init_history": init_state.get("history", []) if init_state else [],
         "data": [str(d) for d in data_dirs] if data_dirs else "simulated pallets", "epochs_run": len(history),
         "epochs": epochs, "batch": batch, "lr0": lr0, "lrf": lrf, "momentum": momentum,
         "weight_decay": weight_decay, "seed": seed, "data_s": round(t_data, 1), "train_s": round(train_s, 1),
+        "time_limit_min": time_limit_min,
         "history": history, "date": time.strftime("%Y-%m-%d"), "torch": torch.__version__,
     }
     (out / "masknet.json").write_text(json.dumps({"config": metrics["config"],
@@ -248,6 +274,21 @@ def train(out_dir: str | Path, config: str | MaskNetConfig = "lite", n_train: in
     (out / "metrics.json").write_text(json.dumps(metrics, indent=1) + "\n")
     write_card(out / "MODEL_CARD.md", metrics)
     return metrics
+
+
+def _load_checkpoint(path: Path) -> dict[str, Any]:
+    """A ``checkpoint.pt`` written by :func:`train` (model weights, config, history), or a clear error."""
+    import torch
+
+    if not path.is_file():
+        raise InputError(f"{path}: no such checkpoint (train masknet writes OUT/checkpoint.pt)")
+    try:
+        state = torch.load(path, weights_only=False, map_location="cpu")
+    except Exception as e:  # noqa: BLE001 - any unreadable file is the same user error
+        raise InputError(f"{path}: not a readable checkpoint ({type(e).__name__})") from None
+    if not isinstance(state, dict) or "model" not in state or "config" not in state:
+        raise InputError(f"{path}: not a MaskNet checkpoint of train masknet (no model weights and config)")
+    return state
 
 
 def _validate(model: Any, va: InstanceDataset, cfg: MaskNetConfig, dc: Any, f1_score: Callable) -> dict[str, float]:
@@ -288,6 +329,15 @@ def _parity(model: Any, cfg: MaskNetConfig, onnx: Path, s: InstanceTarget) -> fl
     return float(max(np.abs(a - b).max() for a, b in zip(ref, got)))
 
 
+def _init_line(m: dict[str, Any]) -> str:
+    if not m.get("init"):
+        return ""
+    h = m.get("init_history") or []
+    mins = sum(e.get("time_s", 0.0) for e in h) / 60
+    return (f"\n- **Fine-tuned** (`--init`) from `{m['init']}`, itself trained {len(h)} epochs ({mins:.1f} min); "
+            "the lines above describe the fine-tuning run.")
+
+
 def write_card(path: Path, m: dict[str, Any]) -> None:
     c = m["config"]
     last = m["history"][-1] if m["history"] else {}
@@ -299,7 +349,8 @@ def write_card(path: Path, m: dict[str, Any]) -> None:
             f"{tuple(c['taps'])} -> URD with {c['urd_channels']} channels each)" if c["backbone"] == "vit"
             else "CNN branches (ablation)")
     dan = f"on at strides {tuple(c['dan_levels'])}" if c["dan"] else "off"
-    data = (f"simulated pallets of seed {m['train_seed']}, {TRAIN_LAYERS[0]}-{TRAIN_LAYERS[1]} layers, all three "
+    lay = m.get("train_layers") or TRAIN_LAYERS
+    data = (f"simulated pallets of seed {m['train_seed']}, {lay[0]}-{lay[1]} layers, all three "
             "shaft lengths, two gantry stations, FM811-like sensor, rendered at 640 x 480; validation "
             f"{m['val_frames']} frames of seed {m['val_seed']}" if m["train_seed"] is not None
             else f"labelled frame folders {m['data']}; validation: the last {m['val_frames']} of them")
@@ -316,7 +367,7 @@ def write_card(path: Path, m: dict[str, Any]) -> None:
 - **Training**: `cellsight train masknet --config {c['name']}`: SGD momentum {m['momentum']} (Nesterov), weight decay
   {m['weight_decay']}, lr {m['lr0']} -> {m['lrf']} (warm-up, cosine), batch {m['batch']}, {m['epochs_run']} epochs,
   seed {m['seed']}, torch {m['torch']}, CPU; data {m['data_s']} s + training {m['train_s'] / 60:.1f} min on the
-  2-core CI-class machine, {m['date']}.
+  2-core CI-class machine, {m['date']}.{_init_line(m)}
 - **Validation** (IoU 0.6, shafts at least half visible): F1 {last.get('val_f1', float('nan'))}, mean best mask
   IoU {last.get('val_mean_iou', float('nan'))}. Held-out benchmark: `cellsight bench masknet` (BENCHMARKS.md).
 - **ONNX parity** with PyTorch: max abs difference {m['onnx_torch_max_abs_diff']:.2e}.
