@@ -284,16 +284,16 @@ def test_ablation_bench_reuses_trained_variants_and_tabulates(tmp_path):
     f = tmp_path / "no_dan"
     f.mkdir()
     (f / "masknet.onnx").write_bytes(b"x")
-    (f / "metrics.json").write_text(json.dumps({"time_limit_min": 6.0, "train_frames": 320, "train_layers": [1, 10]}))
-    assert _trained(f, 6.0, 160, (1, 10))
-    assert not _trained(f, 5.0, 160, (1, 10)) and not _trained(f, 6.0, 80, (1, 10))
-    assert not _trained(f, 6.0, 160, (2, 10)) and not _trained(tmp_path / "full", 6.0, 160, (1, 10))
+    (f / "metrics.json").write_text(json.dumps({"epochs_run": 4, "train_frames": 320, "train_layers": [1, 10]}))
+    assert _trained(f, 4, 160, (1, 10))
+    assert not _trained(f, 3, 160, (1, 10)) and not _trained(f, 4, 80, (1, 10))
+    assert not _trained(f, 4, 160, (2, 10)) and not _trained(tmp_path / "full", 4, 160, (1, 10))
     with pytest.raises(UsageError):
         run(tmp_path, variants=("no_such",))
     row = {"variant": "no_dan", "change": "x", "precision": 1, "recall": 0.5, "f1": 2 / 3, "map50": 0.7, "map": 0.6,
-           "ms_per_frame": 40.2, "params": 3_360_000, "epochs": 2}
+           "ms_per_frame": 40.2, "params": 3_360_000, "epochs": 2, "train_min": 4.26}
     t = table({"rows": [row]}).splitlines()
-    assert len(t) == 3 and t[2].startswith("| no_dan | x | 1.000 | 0.500 | 0.667 | 0.700 | 0.600 | 2 | 3.36 M | 40 |")
+    assert len(t) == 3 and t[2] == "| no_dan | x | 1.000 | 0.500 | 0.667 | 0.700 | 0.600 | 2 | 4.3 | 3.36 M | 40 |"
     assert parse_layers("1:10") == (1, 10)
     for bad in ("3:1", "0:2", "5", "a:b"):
         with pytest.raises(UsageError):

@@ -207,13 +207,13 @@ def register_bench(bench_app: typer.Typer) -> None:
         out: Path = typer.Option(Path("bench_out/masknet-ablations"), "--out",
                                  help="Folder for one model per variant, eval/ and summary.json."),
         variants: list[str] = typer.Option(None, "--variant", help="Variants to run (repeatable; default all)."),
-        minutes: float = typer.Option(6.0, "--minutes", min=0.5, help="Training budget per variant (wall clock)."),
+        epochs: int = typer.Option(4, "--epochs", min=1, help="Training epochs per variant (the same for all)."),
         pallets: int = typer.Option(160, "--pallets", min=2, help="Simulated training pallets, shared by all."),
         layers: str = typer.Option("1:10", "--layers", help="Layer range MIN:MAX of the training pallets."),
         sim_data: Path | None = typer.Option(None, "--sim-data", help="Simulated training pallets (default OUT/data)."),
         eval_pallets: int = typer.Option(20, "--eval-pallets", min=1, help="Held-out pallets (two frames each)."),
         data: Path | None = typer.Option(None, "--data", help="Where the held-out pallets are rendered/reused."),
-        quick: bool = typer.Option(False, "--quick", help="full + no_dan, 1 min each, 8 pallets, 2 held out."),
+        quick: bool = typer.Option(False, "--quick", help="full + no_dan, 1 epoch on 8 pallets, 2 held out."),
     ) -> None:
         """Table 4 at lite scale: every MaskNet ablation trained on the same data and budget, scored alike."""
         from cellsight.bench.masknet_ablations import run as ablation_run
@@ -224,8 +224,8 @@ def register_bench(bench_app: typer.Typer) -> None:
         _need_torch()
         lo_hi = parse_layers(layers)
         if quick:
-            variants, minutes, pallets, eval_pallets = ["no_dan"], 1.0, 8, 2
-        s = ablation_run(out, tuple(variants) if variants else tuple(ABLATIONS), minutes, pallets,
+            variants, epochs, pallets, eval_pallets = ["no_dan"], 1, 8, 2
+        s = ablation_run(out, tuple(variants) if variants else tuple(ABLATIONS), epochs, pallets,
                          layers=lo_hi, sim_data=sim_data, eval_pallets=eval_pallets, eval_data=data,
                          progress=progress, log=say)
         say(table(s))

@@ -33,7 +33,8 @@ MIN_VISIBLE = 0.5
 
 def simulate_pallets(root: Path, n: int, seed: int, scale: float = 0.5, layers: tuple[int, int] = TRAIN_LAYERS,
                      progress: Callable | None = None) -> list[Path]:
-    """Render ``n`` pallets (both stations) under ``root`` (kept: a second call reuses them); frame folders.
+    """Render ``n`` pallets (both stations) under ``root`` (kept: a second call reuses them); the frame folders of
+    those ``n`` pallets (a folder holding more pallets gives its first ``n``).
     ``root/sim.json`` records the seed, scale and layer range, so a folder is never reused for other pallets."""
     from cellsight.sim.scenes.pallet import PalletConfig, write_pallet_scene
 
@@ -52,7 +53,7 @@ def simulate_pallets(root: Path, n: int, seed: int, scale: float = 0.5, layers: 
         if not (p / "gt.json").is_file():
             write_pallet_scene(p, seed, i, PalletConfig(length_class=LENGTHS[i % 3], layers=layers,
                                                         image_scale=scale))
-    return find_frames(root)
+    return find_frames([root / f"pallet_{i:05d}" for i in range(n)])
 
 
 def visible_fractions(frame_dir: Path) -> dict[int, float] | None:
