@@ -184,7 +184,9 @@ def run(model: Path | None = None, pallets: int = 20, extra_models: Sequence[Pat
     frames = eval_frames(data, pallets, progress=progress)
     models: dict[str, Any] = {}
     curves_pr, curves_f1 = [], []
-    folders = [("masknet", Path(model) if model else SHIPPED)] + [(Path(p).name, Path(p)) for p in extra_models]
+    folders = [("masknet", Path(model) if model else SHIPPED)]
+    for p in extra_models:  # named by folder; by path where two share a name (each model keeps its own row)
+        folders.append((Path(p).name if Path(p).name not in dict(folders) else str(p), Path(p)))
     for name, folder in folders:
         seg = MaskNetSegmenter(folder, conf=0.01)
         conf = MaskNetSegmenter(folder).decode_config.conf

@@ -97,7 +97,10 @@ LITE = MaskNetConfig()
 PAPER = MaskNetConfig(name="paper", input_size=(960, 960), dim=768, depth=20, heads=12, mlp_ratio=4.0,
                       taps=(4, 8, 12, 16, 20), urd_channels=16, widths=(64, 128, 256, 512), dan_levels=(8, 16, 32),
                       n_masks=32, head_width=128, head_convs=2, proto_stride=4)
-PRESETS = {"lite": LITE, "paper": PAPER}
+#: lite at a square 640 x 640 input (YOLO's usual size): patch 32 keeps the ViT at 400 tokens per branch (lite has
+#: 432), so attention stays cheap enough for >= 10 FPS on 2 CPU cores.
+LITE640 = LITE.with_(name="lite640", input_size=(640, 640), patch=32)
+PRESETS = {"lite": LITE, "lite640": LITE640, "paper": PAPER}
 
 #: Table 4 ablations at lite scale: name -> overrides of the lite config.
 ABLATIONS: dict[str, dict[str, Any]] = {
