@@ -12,6 +12,14 @@ from cellsight.core.errors import UsageError
 app = typer.Typer(help="Train the models we ship (PyTorch on the CPU; exported to ONNX).", no_args_is_help=True)
 
 
+def command_line() -> str:
+    """This invocation as a shell command (recorded in model cards so a run can be repeated)."""
+    import shlex
+    import sys
+
+    return "cellsight " + shlex.join(sys.argv[1:])
+
+
 def parse_layers(text: str) -> tuple[int, int]:
     """``--layers MIN:MAX`` -> (MIN, MAX), or a one-line usage error."""
     lo, sep, hi = text.partition(":")
@@ -116,7 +124,7 @@ def masknet(
     m = train(out, config, pallets, val, epochs=epochs, batch=batch, lr0=lr0, seed=seed, data_dirs=data or None,
               preset=PRESETS[preset], resume=resume, time_limit_min=time_limit, layers=parse_layers(layers),
               train_seed=TRAIN_SEED if train_seed is None else train_seed, sim_data=sim_data, init=init,
-              progress=progress, log=say)
+              command=command_line(), progress=progress, log=say)
     last = m["history"][-1]
     say(f"wrote {out}/masknet.onnx ({m['params'] / 1e6:.2f} M parameters, {m['train_s'] / 60:.1f} min): validation "
         f"F1 {last['val_f1']:.3f}, mean mask IoU {last['val_mean_iou']:.3f}; copy masknet.onnx, masknet.json, "

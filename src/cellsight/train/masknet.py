@@ -152,7 +152,8 @@ def train(out_dir: str | Path, config: str | MaskNetConfig = "lite", n_train: in
           weight_decay: float = 5e-4, seed: int = 0, data_dirs: list[Path] | None = None,
           preset: ClassPreset = PALLET, resume: bool = False, time_limit_min: float | None = None,
           layers: tuple[int, int] = TRAIN_LAYERS, train_seed: int = TRAIN_SEED, sim_data: Path | None = None,
-          init: Path | None = None, progress: Callable | None = None, log: Callable = print) -> dict[str, Any]:
+          init: Path | None = None, command: str | None = None, progress: Callable | None = None,
+          log: Callable = print) -> dict[str, Any]:
     """Train, export ``out_dir/masknet.onnx`` + ``masknet.json`` + MODEL_CARD.md + metrics.json; returns metrics.
 
     ``data_dirs``: train on these labelled frame folders instead of simulating pallets (then validation is the
@@ -264,10 +265,11 @@ def train(out_dir: str | Path, config: str | MaskNetConfig = "lite", n_train: in
         "train_seed": train_seed if not data_dirs else None, "val_seed": VAL_SEED if not data_dirs else None,
         "train_layers": list(layers) if not data_dirs else None, "init": str(init) if init else None,
         "init_history": init_state.get("history", []) if init_state else [],
+        "init_command": _base_command(Path(init)) if init else None,
         "data": [str(d) for d in data_dirs] if data_dirs else "simulated pallets", "epochs_run": len(history),
         "epochs": epochs, "batch": batch, "lr0": lr0, "lrf": lrf, "momentum": momentum,
         "weight_decay": weight_decay, "seed": seed, "data_s": round(t_data, 1), "train_s": round(train_s, 1),
-        "time_limit_min": time_limit_min,
+        "time_limit_min": time_limit_min, "command": command,
         "history": history, "date": time.strftime("%Y-%m-%d"), "torch": torch.__version__,
     }
     (out / "masknet.json").write_text(json.dumps({"config": metrics["config"],
@@ -275,6 +277,15 @@ def train(out_dir: str | Path, config: str | MaskNetConfig = "lite", n_train: in
     (out / "metrics.json").write_text(json.dumps(metrics, indent=1) + "\n")
     write_card(out / "MODEL_CARD.md", metrics)
     return metrics
+
+
+def _base_command(ckpt: Path) -> str | None:
+    """The command that trained a checkpoint, from the metrics.json beside it (None when unknown)."""
+    m = ckpt.parent / "metrics.json"
+    try:
+        return json.loads(m.read_text()).get("command") if m.is_file() else None
+    except ValueError:
+        return None
 
 
 def _load_checkpoint(path: Path) -> dict[str, Any]:
@@ -335,8 +346,9 @@ def _init_line(m: dict[str, Any]) -> str:
         return ""
     h = m.get("init_history") or []
     mins = sum(e.get("time_s", 0.0) for e in h) / 60
-    return (f"\n- **Fine-tuned** (`--init`) from `{m['init']}`, itself trained {len(h)} epochs ({mins:.1f} min); "
-            "the lines above describe the fine-tuning run.")
+    base = m.get("init_command")
+    return (f"\n- **Fine-tuned** (`--init`) from `{m['init']}`, itself trained {len(h)} epochs ({mins:.1f} min)"
+            + (f" by `{base}`" if base else "") + "; the lines above describe the fine-tuning run.")
 
 
 def write_card(path: Path, m: dict[str, Any]) -> None:
@@ -351,6 +363,7 @@ def write_card(path: Path, m: dict[str, Any]) -> None:
             else "CNN branches (ablation)")
     dan = f"on at strides {tuple(c['dan_levels'])}" if c["dan"] else "off"
     lay = m.get("train_layers") or TRAIN_LAYERS
+    cmd = m.get("command") or f"cellsight train masknet --config {c['name']}"
     data = (f"simulated pallets of seed {m['train_seed']}, {lay[0]}-{lay[1]} layers, all three "
             "shaft lengths, two gantry stations, FM811-like sensor, rendered at 640 x 480; validation "
             f"{m['val_frames']} frames of seed {m['val_seed']}" if m["train_seed"] is not None
@@ -365,7 +378,7 @@ def write_card(path: Path, m: dict[str, Any]) -> None:
   {m['params'] / 1e6:.2f} M parameters; ONNX {m['onnx_bytes'] / 1e6:.1f} MB.
 - **Data**: {m['train_frames']} training frames ({data}). Shafts less than half visible are ignored (no class
   loss). Augmentation: horizontal flip p = 0.5, colour jitter +-15 %, depth noise sigma 0.01 m.
-- **Training**: `cellsight train masknet --config {c['name']}`: SGD momentum {m['momentum']} (Nesterov), weight decay
+- **Training**: `{cmd}`: SGD momentum {m['momentum']} (Nesterov), weight decay
   {m['weight_decay']}, lr {m['lr0']} -> {m['lrf']} (warm-up, cosine), batch {m['batch']}, {m['epochs_run']} epochs,
   seed {m['seed']}, torch {m['torch']}, CPU; data {m['data_s']} s + training {m['train_s'] / 60:.1f} min on the
   2-core CI-class machine, {m['date']}.{_init_line(m)}
