@@ -233,8 +233,9 @@ def test_bench_masknet_scores_models_the_same_way(tiny_model, tmp_path):
     from cellsight.bench.masknet import run
 
     out, _ = tiny_model
-    s = run(out, pallets=1, out_dir=tmp_path / "b", data_dir=tmp_path / "p", fps=False)
-    assert set(s["models"]) == {"masknet", "depth"}
+    s = run(out, pallets=1, extra_models=[out, out], out_dir=tmp_path / "b", data_dir=tmp_path / "p", fps=False)
+    assert set(s["models"]) == {"masknet", out.name, str(out), "depth"}  # same-named folders keep their own rows
+    assert s["models"][out.name]["map"] == s["models"]["masknet"]["map"]
     assert s["models"]["depth"]["f1"] > 0.8  # the classical segmenter through the same scoring
     for r in s["models"].values():
         assert 0 <= r["precision"] <= 1 and 0 <= r["recall"] <= 1 and r["frames"] == 2
