@@ -211,14 +211,18 @@ def test_segmenter_registry_runs_the_onnx_model(tiny_model, pallet_frames):
 
 
 @pytest.mark.skipif(not (SHIPPED / "masknet.onnx").is_file(), reason="no shipped MaskNet weights")
-def test_shipped_model_finds_the_shafts_of_a_held_out_pallet(tmp_path):
+# The deck pallets are ones where the model trained without 1-layer pallets made false positives (F1 0.94-0.97).
+@pytest.mark.parametrize("layers,seeds,min_f1", [(12, (880_000,), 0.9), (1, (880_001, 880_002, 880_006), 0.99)],
+                         ids=["tall-stack", "last-layer-on-the-deck"])
+def test_shipped_model_finds_the_shafts_of_a_held_out_pallet(tmp_path, layers, seeds, min_f1):
     from cellsight.bench.masknet import drop_ignored, ground_truth
     from cellsight.segment.data import find_frames
     from cellsight.segment.masknet.infer import MaskNetSegmenter
     from cellsight.segment.metrics import evaluate
     from cellsight.train.masknet import simulate_pallets
 
-    simulate_pallets(tmp_path, 1, 880_000, scale=0.5, layers=(12, 12))
+    for seed in seeds:
+        simulate_pallets(tmp_path / str(seed), 1, seed, scale=0.5, layers=(layers, layers))
     seg = MaskNetSegmenter()
     preds, gts = [], []
     for fd in find_frames(tmp_path):
@@ -226,7 +230,7 @@ def test_shipped_model_finds_the_shafts_of_a_held_out_pallet(tmp_path):
         preds.append(drop_ignored(seg.segment(load_frame(fd)), marked))
         gts.append((masks, cls))
     r = evaluate(preds, gts, iou=0.6, score_threshold=seg.decode_config.conf)
-    assert r["f1"] >= 0.9, r
+    assert r["f1"] >= min_f1, r
 
 
 def test_bench_masknet_scores_models_the_same_way(tiny_model, tmp_path):
