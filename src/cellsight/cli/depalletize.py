@@ -229,5 +229,6 @@ def register_bench(bench_app: typer.Typer) -> None:
                          layers=lo_hi, sim_data=sim_data, eval_pallets=eval_pallets, eval_data=data,
                          progress=progress, log=say)
         say(table(s))
-        say(f"{s['eval_frames']} held-out frames; summary in {out / 'summary.json'}")
+        say(f"{s['eval_frames']} held-out frames; summary in {out / 'summary.json'}"
+            + ("; --quick only checks the code path (a few training steps: the models are untrained)" if quick else ""))
 
