@@ -217,7 +217,8 @@ def test_gaps_bad_input_exits_3(broken_frames, tmp_path, capsys, case, word):
 
 
 @pytest.mark.parametrize("argv, code, word", [
-    (["--roi", "1,2,3"], 2, "--roi"), (["--roi", "a,b,c,d,e,f"], 2, "--roi"), (["--roi", "1,0,0,1,0,1"], 3, "ROI"),
+    (["--roi", "1,2,3"], 2, "--roi"), (["--roi", "a,b,c,d,e,f"], 2, "--roi"), (["--roi", "1,0,0,1,0,1"], 2, "--roi"),
+    (["--roi", "0,1,0,1,0,nan"], 2, "--roi"),
     (["--clusterer", "kmeans"], 2, "kmeans"), (["--threshold", "mean"], 2, "mean"), (["--volume", "voxel"], 2, "voxel"),
 ])
 def test_gaps_bad_options(scene, tmp_path, capsys, argv, code, word):

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import typer
@@ -25,8 +26,10 @@ def _gap_config(clusterer: str, threshold: str, volume: str, roi: str | None):
             box = tuple(float(v) for v in roi.split(","))
         except ValueError:
             raise UsageError(f"--roi must be 6 numbers xmin,xmax,ymin,ymax,zmin,zmax (metres), got {roi!r}") from None
-        if len(box) != 6:
+        if len(box) != 6 or not all(math.isfinite(v) for v in box):
             raise UsageError(f"--roi must be 6 numbers xmin,xmax,ymin,ymax,zmin,zmax (metres), got {roi!r}")
+        if any(box[i] >= box[i + 1] for i in (0, 2, 4)):
+            raise UsageError(f"--roi needs each min below its max (xmin,xmax,ymin,ymax,zmin,zmax), got {roi!r}")
     return GapConfig(clusterer=clusterer, threshold=threshold, volume=volume, roi_camera_m=box)
 
 
