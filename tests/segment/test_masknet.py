@@ -263,6 +263,11 @@ def test_fine_tune_starts_from_the_checkpoint_and_keeps_its_config(tiny_model, p
     assert "Fine-tuned" in (tmp_path / "ft" / "MODEL_CARD.md").read_text()
     with pytest.raises(InputError):
         train(tmp_path / "ft2", epochs=1, data_dirs=[pallet_frames], init=tmp_path / "none.pt", log=lambda s: None)
+    from cellsight.segment.data import HDD_PARTS
+
+    with pytest.raises(UsageError):  # a 1-class checkpoint cannot start a 12-class model
+        train(tmp_path / "ft4", epochs=1, data_dirs=[pallet_frames], preset=HDD_PARTS, init=out / "checkpoint.pt",
+              log=lambda s: None)
     (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
     with pytest.raises(InputError):
         train(tmp_path / "ft3", epochs=1, data_dirs=[pallet_frames], init=tmp_path / "bad.pt", log=lambda s: None)

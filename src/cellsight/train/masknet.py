@@ -196,7 +196,11 @@ def train(out_dir: str | Path, config: str | MaskNetConfig = "lite", n_train: in
 
     model = build_masknet(cfg)
     if init_state is not None:
-        model.load_state_dict(init_state["model"])
+        try:
+            model.load_state_dict(init_state["model"])
+        except RuntimeError:
+            raise UsageError(f"{init}: its weights do not fit a {cfg.name} model with classes {cfg.class_names} "
+                             "(fine-tune with the classes it was trained on)") from None
         log(f"fine-tuning from {init} (config {cfg.name}, trained {init_state.get('epoch', '?')} epochs)")
     opt = torch.optim.SGD(param_groups(model, weight_decay), lr=lr0, momentum=momentum, nesterov=True)
     steps_per_epoch = len(ds) // batch
