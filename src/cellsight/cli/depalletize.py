@@ -231,4 +231,3 @@ def register_bench(bench_app: typer.Typer) -> None:
         say(table(s))
         say(f"{s['eval_frames']} held-out frames; summary in {out / 'summary.json'}"
             + ("; --quick only checks the code path (a few training steps: the models are untrained)" if quick else ""))
-
