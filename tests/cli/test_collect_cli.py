@@ -96,3 +96,12 @@ def test_record_sim(tmp_path):
     assert main(["-q", "record", "--camera", "sim", "--n", "2", "--seed", "1", "--out", str(out)]) == 0
     assert {p.name for p in out.iterdir()} == {"000000", "000001", "rack.yaml", "record.json"}
     assert main(["-q", "info", str(out / "000001")]) == 0
+
+
+@pytest.mark.parametrize("args, needle", [(["--design", "bogus"], "--design"),
+                                          (["--design", "frame", "--finetune", "x"], "slot model")])
+def test_train_occupancy_bad_design_is_a_usage_error(args, needle, tmp_path, capsys):
+    pytest.importorskip("torch")
+    rc = main(["train", "occupancy", "--out", str(tmp_path / "m"), *args])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 2 and len(err) == 1 and needle in err[0]

@@ -109,7 +109,8 @@ def test_learned_method_runs_the_shipped_cnn(scan, tmp_path, capsys):
     r = tmp_path / "r.json"
     rc, out, err = run(capsys, [str(scan / "global"), "--method", "learned", "--out", str(r)])
     d = json.loads(r.read_text())
-    assert rc == 0 and d["status"] == "ok" and d["method"] == "learned" and d["rack_pose_camera"] is None, out + err
+    assert rc == 0 and d["status"] == "ok" and d["method"] == "learned", out + err
+    assert len(d["rack_pose_camera"]) == 4  # the slot model runs on the localised rack
 
 
 def test_learned_on_rgb_only_without_depth_anything_exits_3(scan, tmp_path, capsys, monkeypatch):

@@ -20,9 +20,9 @@ BENCH_SEED = 920_000  # disjoint from training (500 000 / 600 000) and the occup
 def plan(quick: bool) -> dict[str, Any]:
     if quick:
         return {"train_episodes": 3, "train_steps": 15, "test_episodes": 2, "test_steps": 10, "ref_episodes": 1,
-                "ref_steps": 10, "epochs": 6}
+                "ref_steps": 10, "epochs": 2}
     return {"train_episodes": 8, "train_steps": 49, "test_episodes": 3, "test_steps": 30, "ref_episodes": 2,
-            "ref_steps": 30, "epochs": 15}
+            "ref_steps": 30, "epochs": 6}
 
 
 def collect_episode(out: Path, index: int, steps: int, setting: str) -> tuple[Path, list[float], float]:
@@ -44,12 +44,32 @@ def collect_episode(out: Path, index: int, steps: int, setting: str) -> tuple[Pa
 
 
 def evaluate_base(dirs: list[Path]) -> tuple[float, float, int]:
+    """The shipped slot model on every frame under ``dirs``: per-slot accuracy, exact match, frames."""
+    from cellsight.cells.tuberack.learned import SLOT_MODEL_FILE
     from cellsight.models.runtime import shipped
-    from cellsight.train.occupancy import evaluate_logits, load_recorded
+    from cellsight.train.occupancy import frame_accuracy, load_recorded
 
-    X, Y, _, _ = load_recorded(dirs)
-    acc, exact = evaluate_logits(shipped("occupancy/occupancy_cnn.onnx").run(X), Y)
-    return acc, exact, len(X)
+    rec = load_recorded(dirs)
+    logits = shipped(SLOT_MODEL_FILE).run(rec.X)[:, 0] if len(rec.X) else np.zeros(0)
+    acc, exact = frame_accuracy(rec, np.ones(len(rec.episodes), bool), logits)
+    return acc, exact, len(rec.episodes)
+
+
+def evaluate_frame_model(frames: list[str]) -> float | None:
+    """The paper-design whole-frame model (sim only) on these frames: per-slot accuracy (None if not shipped)."""
+    import json
+
+    from cellsight.cells.tuberack.learned import MODEL_FILE, normalise_depth
+    from cellsight.cells.tuberack.pipeline import learned_available
+    from cellsight.core.frame import load_frame
+    from cellsight.models.runtime import shipped
+
+    if not learned_available("frame") or not frames:
+        return None
+    X = np.stack([normalise_depth(load_frame(f).depth_m) for f in frames])
+    Y = np.stack([np.asarray(json.loads((Path(f) / "gt.json").read_text())["occupancy"]).reshape(-1)
+                  for f in frames])
+    return round(float(((shipped(MODEL_FILE).run(X) > 0) == (Y > 0.5)).mean()), 5)
 
 
 def run(out: str | Path, quick: bool = False, progress: Any = None, log: Any = print) -> dict[str, Any]:
@@ -75,12 +95,16 @@ def run(out: str | Path, quick: bool = False, progress: Any = None, log: Any = p
     m = finetune([out / "data" / "shifted"], out / "model", epochs=p["epochs"], holdout=n_te / (n_tr + n_te),
                  progress=progress, log=log)
     frames_shifted = m["frames"]
+    heldout = [f for f in sorted(str(p) for p in (out / "data" / "shifted").glob("ep*/frames/*"))
+               if any(f.startswith(e + "/") for e in m["heldout_episodes"])]
+    frame_model = evaluate_frame_model(heldout)
     summary = {
         "benchmark": "occupancy-finetune", "quick": quick, "plan": p, "bench_seed": BENCH_SEED,
         "sim_only_slot_accuracy": m["before"]["heldout_slot_accuracy"],
         "finetuned_slot_accuracy": m["after"]["heldout_slot_accuracy"],
         "sim_only_exact_match": m["before"]["heldout_exact_match"],
         "finetuned_exact_match": m["after"]["heldout_exact_match"],
+        "frame_model_sim_only_slot_accuracy": frame_model,
         "train_setting_slot_accuracy": ref_acc, "train_setting_exact_match": ref_exact, "train_setting_frames": ref_n,
         "finetune_frames": m["train_frames"], "heldout_frames": m["heldout_frames"],
         "collected_frames": frames_shifted, "split": m["split"],
@@ -91,7 +115,7 @@ def run(out: str | Path, quick: bool = False, progress: Any = None, log: Any = p
         "target": {"finetuned_slot_accuracy": 0.99, "finetune_frames_max": 400},
         "met": bool(m["after"]["heldout_slot_accuracy"] >= 0.99 and m["train_frames"] <= 400),
         "paper": {"sim_only": "0.737-0.922", "finetuned_400_real": "0.972-0.991", "s_per_step": "18.56 (13-28)"},
-        "model": str(out / "model" / "occupancy_cnn.onnx"),
+        "model": str(out / "model" / "occupancy_slots.onnx"),
         "machine": {"cpu": cpu_name()}, "date": time.strftime("%Y-%m-%d"),
     }
     return summary

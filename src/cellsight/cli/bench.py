@@ -132,9 +132,10 @@ def tuberack_types(
 @app.command("occupancy-finetune")
 def occupancy_finetune(
     out: Path = typer.Option(Path("bench_out/occupancy-finetune"), "--out", help="Folder for data, model, summary."),
-    quick: bool = typer.Option(False, "--quick", help="5 short episodes and 6 epochs instead of 11 and 12."),
+    quick: bool = typer.Option(False, "--quick", help="5 short episodes and 2 epochs instead of 11 and 6."),
 ) -> None:
-    """Sim-to-real in simulation: collect (shifted cell) -> fine-tune the shipped model -> held-out before/after."""
+    """Sim-to-real in simulation: collect (shifted cell) -> fine-tune the shipped slot model -> held-out
+    before/after."""
     from cellsight.bench.occupancy_finetune import run
     from cellsight.cli.common import progress
     from cellsight.cli.train import _need_torch
@@ -142,7 +143,10 @@ def occupancy_finetune(
     _need_torch()
     s = run(out, quick, progress=progress, log=say)
     write_json(s, out / "summary.json")
-    say(f"shipped model, training setting: {s['train_setting_slot_accuracy']:.4f} per slot")
+    say(f"shipped slot model, training setting: {s['train_setting_slot_accuracy']:.4f} per slot")
+    if s["frame_model_sim_only_slot_accuracy"] is not None:
+        say(f"paper-design whole-frame model (sim only), shifted held-out: "
+            f"{s['frame_model_sim_only_slot_accuracy']:.4f} per slot")
     say(f"shifted setting, held-out ({s['heldout_frames']} frames): sim only {s['sim_only_slot_accuracy']:.4f} -> "
         f"fine-tuned on {s['finetune_frames']} frames {s['finetuned_slot_accuracy']:.4f} "
         f"(target >= 0.99: {'met' if s['met'] else 'missed'}); summary in {out / 'summary.json'}")

@@ -38,37 +38,50 @@ def _need_torch() -> None:
 @app.command("occupancy")
 def occupancy(
     out: Path = typer.Option(Path("models_out/occupancy"), "--out", help="Folder for the ONNX model and its card."),
-    scenes: int = typer.Option(2400, "--scenes", min=10, help="Training scans."),
+    design: str = typer.Option("slots", "--design", help="slots: the rack-aligned slot model (frames with depth); "
+                               "frame: the paper's whole-frame CNN (the route for RGB-only frames)."),
+    scenes: int | None = typer.Option(None, "--scenes", min=10, help="Training scans (default 800; 2400 for "
+                                      "--design frame)."),
     val: int = typer.Option(240, "--val", min=10, help="Validation scans."),
-    epochs: int | None = typer.Option(None, "--epochs", min=1, help="Epochs (default 14; 15 with --finetune)."),
+    epochs: int | None = typer.Option(None, "--epochs", min=1, help="Epochs (default 6; 14 for --design frame)."),
     seed: int = typer.Option(0, "--seed"),
-    finetune: list[Path] | None = typer.Option(None, "--finetune", help="Continue training the shipped model on "
-                                               "recorded frames (DATASET_DIR of `cellsight collect`; repeatable)."),
+    finetune: list[Path] | None = typer.Option(None, "--finetune", help="Continue training the shipped slot model "
+                                               "on recorded frames (DATASET_DIR of `cellsight collect`; repeatable)."),
     holdout: float = typer.Option(0.2, "--holdout", min=0.01, max=0.9, help="--finetune: held-out share (whole "
                                   "episodes when there are several)."),
-    lr: float | None = typer.Option(None, "--lr", help="Peak learning rate (default 2e-3; 1e-3 with --finetune)."),
+    lr: float | None = typer.Option(None, "--lr", help="Peak learning rate (default 2e-3; 5e-4 with --finetune)."),
 ) -> None:
-    """Learned occupancy CNN on simulated depth (about 15-20 minutes on 2 cores with the defaults), or with
-    --finetune: the shipped model fine-tuned on recorded frames, with before/after accuracy on a held-out split."""
+    """Learned occupancy on simulated depth: the slot model (about 10 minutes on 2 cores) or the paper's
+    whole-frame CNN (about 25 minutes); or with --finetune: the shipped slot model fine-tuned on recorded frames,
+    with before/after accuracy on a held-out split."""
+    if design not in ("slots", "frame"):
+        raise UsageError(f"unknown --design {design!r}; choose slots or frame")
     _need_torch()
     if finetune:
+        if design != "slots":
+            raise UsageError("--finetune continues the slot model; leave out --design frame")
         from cellsight.train.occupancy import finetune as run_finetune
 
         if out == Path("models_out/occupancy"):
             out = Path("models_out/occupancy_finetuned")
-        m = run_finetune(finetune, out, epochs or 15, lr=lr or 1e-3, holdout=holdout, seed=seed,
+        m = run_finetune(finetune, out, epochs or 6, lr=lr or 5e-4, holdout=holdout, seed=seed,
                          progress=progress, log=say)
-        say(f"wrote {out / 'occupancy_cnn.onnx'}: held-out per-slot accuracy {m['before']['heldout_slot_accuracy']:.4f}"
-            f" (shipped) -> {m['after']['heldout_slot_accuracy']:.4f} (fine-tuned on {m['train_frames']} frames, "
-            f"{m['heldout_frames']} held out: {m['split']})")
+        say(f"wrote {out / 'occupancy_slots.onnx'}: held-out per-slot accuracy "
+            f"{m['before']['heldout_slot_accuracy']:.4f} (shipped) -> {m['after']['heldout_slot_accuracy']:.4f} "
+            f"(fine-tuned on {m['train_frames']} frames, {m['heldout_frames']} held out: {m['split']})")
         return
-    epochs = epochs or 14
-    from cellsight.train.occupancy import train
+    if design == "slots":
+        from cellsight.train.occupancy import train_slots
 
-    m = train(out, scenes, val, epochs, lr=lr or 2e-3, seed=seed, progress=progress, log=say)
-    say(f"wrote {out / 'occupancy_cnn.onnx'} ({m['onnx_bytes'] / 1e6:.2f} MB): val slot accuracy "
-        f"{m['val_slot_accuracy']:.4f}, exact match {m['val_exact_match']:.3f}; copy it to "
-        f"src/cellsight/models/occupancy/ to ship it")
+        m = train_slots(out, scenes or 800, val, epochs or 6, lr=lr or 2e-3, seed=seed, progress=progress, log=say)
+        name, dest = "occupancy_slots.onnx", "occupancy_slots"
+    else:
+        from cellsight.train.occupancy import train
+
+        m = train(out, scenes or 2400, val, epochs or 14, lr=lr or 2e-3, seed=seed, progress=progress, log=say)
+        name, dest = "occupancy_cnn.onnx", "occupancy"
+    say(f"wrote {out / name} ({m['onnx_bytes'] / 1e6:.2f} MB): val slot accuracy {m['val_slot_accuracy']:.4f}, "
+        f"exact match {m['val_exact_match']:.3f}; copy the folder's files to src/cellsight/models/{dest}/ to ship it")
 
 
 @app.command("screws")

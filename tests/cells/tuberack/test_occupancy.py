@@ -253,10 +253,13 @@ def test_unknown_method_is_a_usage_error(d405_scans, rack):
         estimate_occupancy(d405_scans[0].frame, rack, method="nope")
 
 
-def test_learned_method_reports_itself_without_a_pose(d405_scans, rack):
+def test_learned_method_reports_itself_with_the_rack_pose(d405_scans, rack):
     res = estimate_occupancy(d405_scans[0].frame, rack, method="learned")
     assert res.method == "learned" and res.occupancy.shape == rack.shape
-    assert res.status == "ok" and res.pose is None  # the shipped CNN (tests/cells/tuberack/test_learned.py)
+    geo = estimate_occupancy(d405_scans[0].frame, rack, method="geometric")
+    # the slot model runs on the same localisation (tests/cells/tuberack/test_learned.py tests its accuracy)
+    assert res.status == "ok" and np.allclose(res.pose.T_camera_rack, geo.pose.T_camera_rack)
+    assert all(s.cap_center_px is None for s in res.slots)
 
 
 def test_auto_without_depth_needs_depth_anything(d405_scans, rack, monkeypatch):

@@ -86,3 +86,90 @@ def predict_probabilities(depth: np.ndarray, rows: int, cols: int, inverse: bool
 
         raise UsageError(f"the learned model predicts {logits.size} slots but the rack has {rows * cols}")
     return (1.0 / (1.0 + np.exp(-logits))).reshape(rows, cols)
+
+
+# --- rack-aligned design (what `learned` runs on frames with depth) ---------------------------------------------
+#
+# The rack is localised first (the same plane fit + grid alignment as the geometric method), every depth point is
+# mapped into the rack frame and rasterised top-down (max height per ``SLOT_GRID_MM`` cell), and one small CNN,
+# shared by all slots, decides each slot from a ``SLOT_PATCH`` x ``SLOT_PATCH`` patch centred on it. Perspective,
+# rack pose and camera height are removed before the network sees anything, every frame gives rows x cols training
+# samples, and the model works for any rack whose pitch is close to the one it was trained on.
+
+SLOT_MODEL_FILE = "occupancy_slots/occupancy_slots.onnx"
+SLOT_GRID_MM = 1.0
+SLOT_PATCH = 40  # cells: 40 mm, the slot and half of each neighbour (pitch ~21 mm)
+HEIGHT_SCALE_M = 0.03  # height above the plate / this -> channel 0 (caps sit 20-80 mm above the plate)
+
+
+def rack_height_map(frame: Any, rack: Any, T_camera_rack: np.ndarray, grid_mm: float = SLOT_GRID_MM,
+                    margin_mm: float = SLOT_PATCH / 2) -> np.ndarray:
+    """(2, H, W) float32 top-down map of the rack from a depth frame: channel 0 = highest point per cell (height
+    above the top plate / ``HEIGHT_SCALE_M``, clipped to [-1, 3]; 0 where nothing was seen), channel 1 = 1 where a
+    point fell. Raster column grows with rack x (slot column), raster row with slot row (rack -y); the map spans
+    the rack's footprint plus ``margin_mm`` on every side."""
+    from cellsight.core.geometry import transform_points
+    from cellsight.core.transforms import invert
+
+    g = grid_mm / 1000
+    hx, hy = rack.size_mm[0] / 2000 + margin_mm / 1000, rack.size_mm[1] / 2000 + margin_mm / 1000
+    W, H = int(round(2 * hx / g)), int(round(2 * hy / g))
+    xyz = frame.xyz()
+    pts = xyz[np.isfinite(xyz[..., 2])]
+    P = transform_points(invert(T_camera_rack), pts)
+    ix = np.floor((P[:, 0] + hx) / g).astype(np.int64)
+    iy = np.floor((hy - P[:, 1]) / g).astype(np.int64)
+    ok = (ix >= 0) & (ix < W) & (iy >= 0) & (iy < H)
+    flat = iy[ok] * W + ix[ok]
+    h = np.clip((P[ok, 2] - rack.top_height_mm / 1000) / HEIGHT_SCALE_M, -1.0, 3.0).astype(np.float32)
+    top = np.full(W * H, -np.inf, np.float32)
+    np.maximum.at(top, flat, h)
+    seen = np.isfinite(top)
+    out = np.zeros((2, H * W), np.float32)
+    out[0, seen], out[1, seen] = top[seen], 1.0
+    return out.reshape(2, H, W)
+
+
+def slot_patches(hmap: np.ndarray, rack: Any, grid_mm: float = SLOT_GRID_MM, margin_mm: float = SLOT_PATCH / 2
+                 ) -> np.ndarray:
+    """(rows * cols, 2, SLOT_PATCH, SLOT_PATCH) patches of a ``rack_height_map``, row-major, each centred on its
+    slot."""
+    r, c = np.meshgrid(np.arange(rack.rows), np.arange(rack.cols), indexing="ij")
+    xy = rack.slot_xy(r, c).reshape(-1, 2) * 1000  # mm
+    hx, hy = rack.size_mm[0] / 2 + margin_mm, rack.size_mm[1] / 2 + margin_mm
+    cols = np.round((xy[:, 0] + hx) / grid_mm).astype(int) - SLOT_PATCH // 2
+    rows = np.round((hy - xy[:, 1]) / grid_mm).astype(int) - SLOT_PATCH // 2
+    pad = SLOT_PATCH
+    padded = np.pad(hmap, ((0, 0), (pad, pad), (pad, pad)))
+    return np.stack([padded[:, y + pad:y + pad + SLOT_PATCH, x + pad:x + pad + SLOT_PATCH]
+                     for y, x in zip(rows, cols)]).astype(np.float32)
+
+
+def slot_inputs(frame: Any, rack: Any, T_camera_rack: np.ndarray) -> np.ndarray:
+    """The slot model's input for a frame with depth and a localised rack."""
+    return slot_patches(rack_height_map(frame, rack, T_camera_rack), rack)
+
+
+def build_slot_model(width: int = 16) -> Any:
+    """PyTorch slot classifier (training only): three conv stages (40 -> 20 -> 10 -> 5 cells) and a two-layer head
+    over the flattened 5 x 5 map, so the head knows where in the patch the evidence lies (own slot vs a
+    neighbour). No BatchNorm: the ONNX export keeps every weight as it is, so fine-tuning can start from it."""
+    from torch import nn
+
+    c = width
+
+    def conv(cin: int, cout: int) -> list[nn.Module]:
+        return [nn.Conv2d(cin, cout, 3, 1, 1), nn.ReLU()]
+
+    return nn.Sequential(*conv(2, c), *conv(c, c), nn.MaxPool2d(2), *conv(c, 2 * c), *conv(2 * c, 2 * c),
+                         nn.MaxPool2d(2), *conv(2 * c, 4 * c), nn.MaxPool2d(2), nn.Flatten(), nn.Dropout(0.2),
+                         nn.Linear(4 * c * (SLOT_PATCH // 8) ** 2, 4 * c), nn.ReLU(), nn.Linear(4 * c, 1))
+
+
+def slot_probabilities(frame: Any, rack: Any, T_camera_rack: np.ndarray, model: str | None = None) -> np.ndarray:
+    """(rows, cols) occupancy probabilities from the slot model (the shipped one unless ``model`` names a file)."""
+    from cellsight.models.runtime import OnnxModel, shipped
+
+    net = shipped(SLOT_MODEL_FILE) if model is None else OnnxModel(model)
+    logits = net.run(slot_inputs(frame, rack, T_camera_rack)).reshape(rack.rows, rack.cols)
+    return 1.0 / (1.0 + np.exp(-logits))
