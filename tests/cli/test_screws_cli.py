@@ -8,9 +8,10 @@ import cv2
 import numpy as np
 import pytest
 
-from cellsight.bench.disassembly_screws import EVAL_SEED, precision_recall
+from cellsight.bench.disassembly_screws import EVAL_SEED, FULL, precision_recall
+from cellsight.cells.disassembly.screw_centers import get_center_model
 from cellsight.cells.disassembly.screw_data import load_top
-from cellsight.cells.disassembly.screws import Screws
+from cellsight.cells.disassembly.screws import ScrewConfig, Screws
 from cellsight.cli.main import main
 from cellsight.sim.scenes.hdd import HddConfig, write_hdd_scene
 
@@ -84,4 +85,6 @@ def test_bench_screws_quick(tmp_path, capsys):
     assert rc == 0, e
     s = json.loads((tmp_path / "summary.json").read_text())
     assert {"ap50", "precision", "recall", "variants", "ms_1200x900_median"} <= set(s) and s["drives"] == 2
-    assert 0.0 <= s["ap50"] <= 1.0 and len(s["variants"]) == 3
+    assert 0.0 <= s["ap50"] <= 1.0 and FULL in s["variants"] and s["variants"][FULL]["ap50"] == s["ap50"]
+    with_centers = get_center_model(ScrewConfig().model_dir) is not None
+    assert len(s["variants"]) == (5 if with_centers else 4)

@@ -41,3 +41,38 @@ def test_confusion_counts():
     p = np.array([0.9, 0.2, 0.7, 0.4])
     y = np.array([1.0, 0.0, 0.0, 1.0])
     assert confusion(p, y) == {"tp": 1, "tn": 1, "fp": 1, "fn": 1}
+
+
+@pytest.fixture(scope="module")
+def drive(tmp_path_factory):
+    from cellsight.sim.scenes.hdd import HddConfig, write_hdd_scene
+
+    return write_hdd_scene(tmp_path_factory.mktemp("drive") / "d", 4_321, 0, HddConfig(stages=("lid_on",)),
+                           views=("top",))
+
+
+def test_center_targets_mark_every_visible_head(drive):
+    from cellsight.cells.disassembly.screw_centers import STRIDE, to_cell
+    from cellsight.train.screws import center_targets
+
+    x, t, g, s = center_targets(drive)
+    assert x.shape[1] == t.shape[1] * STRIDE and x.shape[2] == t.shape[2] * STRIDE
+    assert len(g) >= 2 and (t[0] == 1.0).sum() == len(g)
+    for u, v, r in g:  # g is in network-input pixels
+        i, j = int(round(to_cell(v, 1.0))), int(round(to_cell(u, 1.0)))
+        assert t[0, i, j] == 1.0 and np.isclose(np.exp(t[1, i, j]), r / STRIDE) and t[2, i, j] == 1.0
+    assert np.isfinite(t[1]).sum() == len(g)
+
+
+def test_center_loss_prefers_the_target():
+    from cellsight.train.screws import center_loss
+
+    t = np.zeros((1, 3, 16, 16), np.float32)
+    t[0, 1] = np.nan
+    t[0, 2] = 1.0
+    t[0, 0, 5, 7], t[0, 1, 5, 7] = 1.0, np.log(2.0)
+    good = np.full((1, 2, 16, 16), -8.0, np.float32)
+    good[0, 0, 5, 7], good[0, 1, 5, 7] = 8.0, np.log(2.0)
+    bad = np.full((1, 2, 16, 16), -8.0, np.float32)
+    tt = torch.from_numpy(t)
+    assert float(center_loss(torch.from_numpy(good), tt)) < 0.01 < float(center_loss(torch.from_numpy(bad), tt))

@@ -1,7 +1,9 @@
 """``cellsight bench disassembly-screws``: screw detection AP@0.5 on held-out simulated drives (top camera).
 
 Variants: Hough candidates alone (scored by their accumulator rank, the paper's candidate stage), Hough + the CNN
-ensemble (the paper's detector), and all candidates (Hough + blobs, radius hypotheses) + the ensemble (ours).
+ensemble (the paper's detector), Hough + blobs + the ensemble, the centre-heatmap network alone, and the full
+detector: all candidates (Hough + blobs + heatmap peaks, radius hypotheses) + the ensemble mixed with the heatmap
+(ours).
 AP@0.5 is COCO's (pycocotools, box IoU of the head's bounding square); precision / recall at the detector's score
 threshold with one-to-one matching at IoU 0.5. GT: screws with at least 30 % of the head visible. Drives come from
 ``EVAL_SEED``, never used in training or validation.
@@ -14,16 +16,26 @@ import io
 import platform
 import time
 from collections.abc import Callable, Iterable
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 import cv2
 import numpy as np
 
+from cellsight.cells.disassembly.screw_centers import decode, get_center_model
 from cellsight.cells.disassembly.screw_data import SCREW_STAGES, load_top, work_distance_m
-from cellsight.cells.disassembly.screws import ScrewConfig, Screws, circle_iou, detect_screws
+from cellsight.cells.disassembly.screws import (
+    ScrewConfig,
+    Screws,
+    center_output,
+    circle_iou,
+    detect_screws,
+    radius_range,
+)
 
 EVAL_SEED = 340_000  # fresh: 330_000 was looked at while fixing the scale hypotheses
+FULL = "all candidates (hough + blobs + heatmap) + cnn ensemble (ours)"
 
 
 def coco_ap50(gts: list[np.ndarray], dets: list[Screws]) -> float:
@@ -58,6 +70,14 @@ def coco_ap50(gts: list[np.ndarray], dets: list[Screws]) -> float:
     return float(ev.stats[1])
 
 
+def heatmap_detections(rgb: np.ndarray, K: Any, z_m: float | None, config: ScrewConfig) -> Screws:
+    """The centre-heatmap network on its own: its peaks, radius and probability (no classifier, no other source)."""
+    r = radius_range(K, z_m, config)
+    heat = center_output(rgb, r, config)
+    c = decode(heat[0], heat[1], rgb.shape[:2], 0.05) if heat is not None else np.zeros((0, 4))
+    return Screws(c[:, :2].astype(np.float32), c[:, 2].astype(np.float32), c[:, 3].astype(np.float32))
+
+
 def precision_recall(gts: list[np.ndarray], dets: list[Screws], iou: float = 0.5) -> tuple[float, float, int, int, int]:
     from scipy.optimize import linear_sum_assignment
 
@@ -86,15 +106,24 @@ def run(out: Path, n: int = 30, quick: bool = False,
     data = [load_top(p) for p in scenes]
     gts = [g for _, _, g in data]
     cfg = ScrewConfig()
-    variants = {"hough only (no classifier)": dict(sources="hough", classify=False),
-                "hough + cnn ensemble (paper)": dict(sources="hough", classify=True),
-                "all candidates + cnn ensemble (ours)": dict(sources="all", classify=True)}
+    has_centers = get_center_model(cfg.model_dir) is not None
+    variants: dict[str, dict[str, Any]] = {
+        "hough only (no classifier)": dict(sources="hough", classify=False),
+        "hough + cnn ensemble (paper)": dict(sources="hough", classify=True),
+        "hough + blobs + cnn ensemble": dict(sources="all", classify=True, config=replace(cfg, centers=False))}
+    if has_centers:
+        variants["heatmap network alone (peaks, no classifier)"] = dict(heatmap_only=True)
+    variants[FULL] = dict(sources="all", classify=True)
     table = {}
     for name, kw in variants.items():
         dets, ms = [], []
         for f, _, _ in data:
             t0 = time.perf_counter()
-            dets.append(detect_screws(f.rgb, f.intrinsics, z_m=work_distance_m(f), config=cfg, **kw))
+            if kw.get("heatmap_only"):
+                dets.append(heatmap_detections(f.rgb, f.intrinsics, work_distance_m(f), cfg))
+            else:
+                kw2 = {"config": cfg, **kw}
+                dets.append(detect_screws(f.rgb, f.intrinsics, z_m=work_distance_m(f), **kw2))
             ms.append((time.perf_counter() - t0) * 1000)
         p, r, tp, fp, fn = precision_recall(gts, dets)
         table[name] = {"ap50": round(coco_ap50(gts, dets), 4), "precision": round(p, 4), "recall": round(r, 4),
@@ -108,7 +137,7 @@ def run(out: Path, n: int = 30, quick: bool = False,
         t0 = time.perf_counter()
         detect_screws(big, K, z_m=work_distance_m(f), config=cfg)
         runs.append((time.perf_counter() - t0) * 1000)
-    full = table["all candidates + cnn ensemble (ours)"]
+    full = table[FULL]
     return {"benchmark": "disassembly-screws", "drives": n, "seed": EVAL_SEED, "gt_screws": int(sum(map(len, gts))),
             "ap50": full["ap50"], "precision": full["precision"], "recall": full["recall"],
             "ms_1200x900_median": round(float(np.median(runs)), 1),

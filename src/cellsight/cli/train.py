@@ -90,15 +90,22 @@ def screws(
     drives: int = typer.Option(240, "--drives", min=4, help="Training drives (simulated)."),
     val: int = typer.Option(40, "--val", min=2, help="Validation drives."),
     epochs: int = typer.Option(24, "--epochs", min=1),
+    centers: bool = typer.Option(True, "--centers/--no-centers", help="Train the centre-heatmap network first "
+                                 "(the third candidate source and a second score)."),
+    center_epochs: int = typer.Option(30, "--center-epochs", min=1),
     seed: int = typer.Option(0, "--seed"),
 ) -> None:
-    """Screw / artefact CNN ensemble on simulated candidate crops (about 10 minutes on 2 cores)."""
+    """Screw detector models on simulated drives: the centre-heatmap network, then the screw / artefact CNN
+    ensemble on the candidates of every source (about 25 minutes on 2 cores, plus rendering on a fresh run)."""
     _need_torch()
     from cellsight.train.screws import train
 
-    m = train(out, drives, val, epochs, seed=seed, progress=progress, log=say)
+    m = train(out, drives, val, epochs, seed=seed, centers=centers, center_epochs=center_epochs,
+              progress=progress, log=say)
     cm = m["val_confusion"]
-    say(f"wrote {out}/screw_cnn_a.onnx and screw_cnn_b.onnx: validation accuracy {m['val_accuracy_ensemble']:.4f} "
+    nets = "screw_centers.onnx, screw_cnn_a.onnx and screw_cnn_b.onnx" if centers else \
+        "screw_cnn_a.onnx and screw_cnn_b.onnx"
+    say(f"wrote {nets} to {out}: classifier validation accuracy {m['val_accuracy_ensemble']:.4f} "
         f"(TP {cm['tp']}, TN {cm['tn']}, FP {cm['fp']}, FN {cm['fn']}); copy them with MODEL_CARD.md and "
         f"metrics.json to src/cellsight/models/screws/ to ship them")
 

@@ -3,12 +3,21 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from cellsight.cells.disassembly.screws import ScrewConfig, candidates, circle_iou, crops, preprocess, radius_range
+from cellsight.cells.disassembly.screws import (
+    ScrewConfig,
+    all_candidates,
+    candidates,
+    circle_iou,
+    crops,
+    preprocess,
+    radius_range,
+)
 from cellsight.core.camera import CameraIntrinsics
 from cellsight.core.frame import RGBDFrame, load_frame
 
@@ -52,16 +61,20 @@ def load_top(scene: Path) -> tuple[RGBDFrame, dict[str, Any], np.ndarray]:
     return f, gt, gt_screws_px(gt, K, f.T_world_camera, vis)
 
 
-def labelled_candidates(scene: Path, config: ScrewConfig | None = None, pos_iou: float = 0.5, neg_iou: float = 0.42
-                        ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def labelled_candidates(scene: Path, config: ScrewConfig | None = None, pos_iou: float = 0.5, neg_iou: float = 0.42,
+                        centers: Path | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Crops (N, 3, CROP, CROP), labels (N,) 1 = screw, and the candidates (N, 4) of one scene. A candidate is a
     screw at box IoU >= ``pos_iou`` with a visible GT head and an artefact below ``neg_iou``; the thin band in
     between is left out. A head seen at a wrong scale hypothesis (x0.6 or x1.6: IoU 0.36-0.39) is a negative, so
-    the classifier learns to pick the scale."""
+    the classifier learns to pick the scale. ``centers``: a folder with the heatmap network, whose peaks are
+    candidates too (as in the detector)."""
     config = config or ScrewConfig()
     f, _, gts = load_top(scene)
-    gray = preprocess(f.rgb, config)
-    c = candidates(gray, radius_range(f.intrinsics, work_distance_m(f), config), config, "all", expand=True)
+    r = radius_range(f.intrinsics, work_distance_m(f), config)
+    if centers is None:
+        c = candidates(preprocess(f.rgb, config), r, config, "all", expand=True)
+    else:  # the detector's own candidate set, with the heatmap network in ``centers`` (a model folder)
+        c, _ = all_candidates(f.rgb, r, replace(config, model_dir=Path(centers), centers=True), "all", expand=True)
     best = circle_iou(c[:, :3], gts).max(1) if len(gts) and len(c) else np.zeros(len(c))
     keep = (best >= pos_iou) | (best < neg_iou)
     c = c[keep]

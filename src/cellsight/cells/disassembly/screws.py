@@ -1,10 +1,11 @@
 """Screw detection: circle candidates -> crops -> an ensemble of two small CNNs -> screw / artefact.
 
 The HDD paper: ``cv2.HoughCircles`` candidates, crops classified by InceptionV3 + Xception with a weighted sum of
-their outputs. Its detector's AP stays at 80 % because a screw that Hough misses is never classified. Ours adds a
-second candidate source that does not need circle edges (OpenCV's blob detector on the CLAHE image: dark and
-bright round blobs), merges both by non-maximum suppression, and classifies every candidate. The CNNs are ours:
-small enough to train on a CPU (``cellsight train screws``), shipped as ONNX.
+their outputs. Its detector's AP stays at 80 % because a screw that Hough misses is never classified. Ours adds two
+candidate sources that do not need circle edges: OpenCV's blob detector on the CLAHE image (dark and bright round
+blobs) and the peaks of a centre-heatmap network (``screw_centers.py``). It merges all of them by non-maximum
+suppression and classifies every candidate. The final score mixes the classifier with the heatmap's value at the
+candidate. The CNNs are ours: small enough to train on a CPU (``cellsight train screws``), shipped as ONNX.
 
 Radii: with depth (or a known camera distance) the expected head radius in pixels comes from the head diameter in
 mm and the intrinsics; without it (a plain photo) ``ScrewConfig.radius_px`` bounds the search.
@@ -19,6 +20,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from cellsight.cells.disassembly.screw_centers import decode, get_center_model, sample
 from cellsight.core.camera import CameraIntrinsics
 from cellsight.core.errors import InputError
 
@@ -38,6 +40,9 @@ class ScrewConfig:
     hough_param1: float = 90.0     # Canny high threshold
     hough_param2: float = 13.0     # accumulator threshold (low: recall first, the classifier decides)
     blobs: bool = True             # second candidate source
+    centers: bool = True           # third: the centre-heatmap network's peaks (when models/screws has it)
+    center_threshold: float = 0.1  # heatmap peaks above this are candidates
+    center_weight: float | None = None  # final score = (1 - w) classifier + w heatmap; None = trained (metrics.json)
     nms_iou: float = 0.3
     scales: tuple[float, ...] = (0.6, 1.0, 1.6)          # radius hypotheses per candidate (see candidates())
     score_threshold: float = 0.5
@@ -161,9 +166,9 @@ def nms(c: np.ndarray, iou: float, centre_inside: bool = False) -> np.ndarray:
 
 def candidates(gray: np.ndarray, r: tuple[float, float], config: ScrewConfig, sources: str = "all",
                expand: bool = False) -> np.ndarray:
-    """Merged candidates (N, 4): ``sources`` "hough" or "all" (Hough + blobs). With ``expand`` every candidate
-    is also tried at ``config.scales`` times its radius (within the range): Hough often locks onto the drive
-    recess inside a head, right centre but wrong size; the classifier then picks the scale."""
+    """Merged edge / blob candidates (N, 4): ``sources`` "hough" or "all" (Hough + blobs). With ``expand`` every
+    candidate is also tried at ``config.scales`` times its radius (within the range): Hough often locks onto the
+    drive recess inside a head, right centre but wrong size; the classifier then picks the scale."""
     c = hough_candidates(gray, r, config)
     if sources == "all" and config.blobs:
         c = np.concatenate([c, blob_candidates(gray, r)])
@@ -196,7 +201,8 @@ def normalise_crops(x: np.ndarray) -> np.ndarray:
 
 
 class ScrewClassifier:
-    """The shipped ensemble: two ONNX CNNs whose screw probabilities are combined by a weighted sum."""
+    """The shipped ensemble: two ONNX CNNs whose screw probabilities are combined by a weighted sum;
+    ``center_weight`` is the heatmap's share of the final score (both chosen on validation by training)."""
 
     def __init__(self, model_dir: Path = MODEL_DIR, weights: tuple[float, float] | None = None):
         import json
@@ -205,11 +211,12 @@ class ScrewClassifier:
 
         self.models = [OnnxModel(Path(model_dir) / f"screw_cnn_{k}.onnx") for k in ("a", "b")]
         metrics = Path(model_dir) / "metrics.json"
+        m = json.loads(metrics.read_text()) if metrics.is_file() else {}
         if weights is None:  # the weights chosen on validation by `cellsight train screws`
-            weights = json.loads(metrics.read_text()).get("ensemble_weights", (0.5, 0.5)) if metrics.is_file() \
-                else (0.5, 0.5)
+            weights = m.get("ensemble_weights", (0.5, 0.5))
         w = np.asarray(weights, float)
         self.weights = w / w.sum()
+        self.center_weight = float(m.get("center_weight", 0.5))
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
         if len(x) == 0:
@@ -229,6 +236,32 @@ def get_classifier(config: ScrewConfig) -> ScrewClassifier:
     return _CLASSIFIERS[key]
 
 
+def center_output(rgb: np.ndarray, r: tuple[float, float], config: ScrewConfig) -> tuple[np.ndarray, float] | None:
+    """The heatmap network's raw output and input scale, or None when it is switched off or not installed."""
+    if not config.centers:
+        return None
+    model = get_center_model(config.model_dir)
+    return model(rgb, r) if model is not None else None
+
+
+def all_candidates(rgb: np.ndarray, r: tuple[float, float], config: ScrewConfig, sources: str = "all",
+                   expand: bool = False) -> tuple[np.ndarray, np.ndarray | None]:
+    """Every source's candidates (N, 4) and the heatmap's value at each (N,), None without the network.
+
+    With the network (``sources`` "all"): its peaks, at their predicted radius, plus the Hough and blob candidates
+    that no peak explains (centre outside every peak's radius: the peak has the better centre and size)."""
+    c = candidates(preprocess(rgb, config), r, config, sources, expand)
+    heat = center_output(rgb, r, config) if sources == "all" else None
+    if heat is None:
+        return c, None
+    peaks = decode(heat[0], heat[1], rgb.shape[:2], config.center_threshold)
+    if len(peaks) and len(c):
+        d = np.linalg.norm(c[:, None, :2] - peaks[None, :, :2], axis=2)
+        c = c[~(d < peaks[None, :, 2]).any(1)]
+    hm = np.concatenate([peaks[:, 3], sample(heat[0], heat[1], c[:, :2]) if len(c) else np.zeros(0)])
+    return np.concatenate([peaks, c]), hm.astype(np.float32)
+
+
 def detect_screws(rgb: np.ndarray, K: CameraIntrinsics | None = None, depth_m: np.ndarray | None = None,
                   z_m: float | None = None, config: ScrewConfig | None = None, sources: str = "all",
                   classify: bool = True) -> Screws:
@@ -236,14 +269,17 @@ def detect_screws(rgb: np.ndarray, K: CameraIntrinsics | None = None, depth_m: n
     depth each screw also gets its 3-D centre and head diameter. ``sources`` "hough" | "all"; ``classify=False``
     returns the raw candidates scored by their source (the paper's Hough-only baseline)."""
     config = config or ScrewConfig()
-    gray = preprocess(rgb, config)
     if depth_m is not None and z_m is None:
         ok = np.isfinite(depth_m) & (depth_m > 0)
         z_m = float(np.median(depth_m[ok])) if ok.any() else None
     r = radius_range(K, z_m, config)
-    c = candidates(gray, r, config, sources, expand=classify)
+    c, hm = all_candidates(rgb, r, config, sources, expand=classify)
     if classify:
-        score = get_classifier(config)(crops(rgb, c))
+        clf = get_classifier(config)
+        score = clf(crops(rgb, c))
+        if hm is not None and len(c):
+            w = clf.center_weight if config.center_weight is None else config.center_weight
+            score = ((1 - w) * score + w * hm).astype(np.float32)
         keep = score >= config.score_threshold
         c = nms(np.column_stack([c[keep, :3], score[keep]]), config.nms_iou, centre_inside=True)
         score = c[:, 3].astype(np.float32)
