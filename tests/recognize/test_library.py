@@ -152,3 +152,17 @@ def test_cli(tmp_path, capsys):
     assert main(["types", "list", "--library", str(tmp_path / "none.sqlite")]) == 3
     err = capsys.readouterr().err
     assert err.count("error:") == 2 and "Traceback" not in err
+
+
+def test_a_library_keeps_its_feature_version(tmp_path):
+    with TypeLibrary(tmp_path / "lib.sqlite") as lib:
+        lib.check_features("cap-v2")  # an empty library takes the version
+        _scan(lib, "scan-1", new_groups=1)
+        lib.check_features("cap-v2")
+        with pytest.raises(InputError, match="cap-v2 cap features .* computes cap-v9"):
+            lib.check_features("cap-v9")
+    with TypeLibrary(tmp_path / "old.sqlite") as lib:  # a library from before the key: its types are cap-v1
+        _scan(lib, "scan-1", new_groups=1)
+        with pytest.raises(InputError, match="cap-v1"):
+            lib.check_features("cap-v2")
+        assert len(lib.types()) == 1  # refused, not changed

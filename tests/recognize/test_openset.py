@@ -81,8 +81,8 @@ def test_zero_shot_types_on_look_alike_caps(cap_sets):
     name = {i: next(iter(groups[k])) for i, k in enumerate(sorted(groups))}
     j, _ = match_known(F1, protos, spreads)
     acc = np.mean([name.get(int(jj)) == t for jj, t in zip(j, T1)])  # a split type still matches one of its parts
-    # Measured 11/12 here: one heparin cap matched to a lithium group. Only look-alike pairs are in these racks
-    # (the hardest case); white-balance jitter moves b* by ~1.5, against a 6.7 gap. #5's target is 99 %.
+    # Only look-alike pairs are in these racks (the hardest case): the greens differ by ~12 degrees of hue, the reds
+    # by 2.6 mm of diameter. #5's target is 99 % (BENCHMARKS.md has the measured rate).
     assert acc >= 0.9, (acc, list(zip(j, T1)))
 
 

@@ -4,12 +4,14 @@ For 2 / 3 / 4 known types x 10 / 20 / 30 tubes: a first rack builds a fresh libr
 same types measures the matching accuracy (a tube is right when it gets the library type made from its true type);
 racks with +1 and +2 new types — the look-alikes of known ones: serum_red_16x100 of serum_red_13x100,
 lithium_green of heparin_green — measure the new-type accuracy (a new tube is right when it gets a type id that
-did not exist before that rack).
+did not exist before that rack). Each of the three later racks meets a copy of the library as the first rack
+left it, so the +1 rack's new type is not already known to the +2 rack.
 """
 
 from __future__ import annotations
 
 import json
+import shutil
 import tempfile
 import time
 from collections import Counter
@@ -46,15 +48,22 @@ def run(reps: int = 2, progress: Any = None) -> dict[str, Any]:
         for k, n, r in it:
             base = 10_000 * k + 100 * n + 10 * r
             known = KNOWN[:k]
-            with TypeLibrary(Path(tmp) / f"lib_{k}_{n}_{r}.sqlite") as lib:
+            base_lib = Path(tmp) / f"lib_{k}_{n}_{r}.sqlite"
+            with TypeLibrary(base_lib) as lib:
                 res0, gt0 = _run_scan(Path(tmp) / f"b{base}", base, known, n, lib)
-                votes: dict[int, Counter] = {}
-                for s in res0["slots"]:
-                    if s.get("type_id") is not None:
-                        votes.setdefault(s["type_id"], Counter())[gt0["types"][s["row"]][s["col"]]] += 1
-                made_for = {tid: c.most_common(1)[0][0] for tid, c in votes.items()}
-                d = acc.setdefault((k, n), {"match_ok": [], "match_n": [], "new_ok": [], "new_n": []})
-                for extra, idx in ((0, 1), (1, 2), (2, 3)):
+            votes: dict[int, Counter] = {}
+            for s in res0["slots"]:
+                if s.get("type_id") is not None:
+                    votes.setdefault(s["type_id"], Counter())[gt0["types"][s["row"]][s["col"]]] += 1
+            made_for = {tid: c.most_common(1)[0][0] for tid, c in votes.items()}
+            d = acc.setdefault((k, n), {"match_ok": [], "match_n": [], "new_ok": [], "new_n": []})
+            for extra, idx in ((0, 1), (1, 2), (2, 3)):
+                # Every later rack meets the library as the first rack left it (a copy): its new types are new to
+                # that library. (Run in sequence on one library, the +1 rack's new type would already be known to
+                # the +2 rack, and matching it correctly would count as a miss.)
+                lib_path = Path(tmp) / f"lib_{k}_{n}_{r}_{extra}.sqlite"
+                shutil.copyfile(base_lib, lib_path)
+                with TypeLibrary(lib_path) as lib:
                     names = known + NEW[:extra]
                     before = {t.id for t in lib.types()}
                     res, gt = _run_scan(Path(tmp) / f"e{base}_{extra}", base + idx, names, n, lib)

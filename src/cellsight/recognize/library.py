@@ -112,6 +112,23 @@ class TypeLibrary:
     def close(self) -> None:
         self.conn.close()
 
+    def check_features(self, version: str) -> None:
+        """A library keeps the cap-feature version its prototypes were computed with (meta key ``features``); an
+        empty library takes ``version``, a library of another version is refused (its prototypes would not compare).
+        Libraries from before the key existed hold "cap-v1" features."""
+        row = self.conn.execute("SELECT value FROM meta WHERE key='features'").fetchone()
+        if row is None:
+            has_types = self.conn.execute("SELECT 1 FROM types LIMIT 1").fetchone() is not None
+            if has_types:
+                row = ("cap-v1",)
+            else:
+                with self._tx() as c:
+                    c.execute("INSERT OR IGNORE INTO meta(key, value) VALUES ('features', ?)", (version,))
+                return
+        if row[0] != version:
+            raise InputError(f"{self.path}: its types were built with {row[0]} cap features and this cellsight "
+                             f"computes {version}; start a new library (or re-run the scans into one)")
+
     def __enter__(self) -> TypeLibrary:
         return self
 

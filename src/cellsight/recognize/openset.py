@@ -22,10 +22,13 @@ from cellsight.core.errors import UsageError
 
 @dataclass(frozen=True)
 class OpenSetConfig:
-    threshold: float = 5.0  # same-type tubes lie ~3 units from their prototype, the closest look-alikes ~6 apart
-    spread_factor: float = 1.6
+    # Calibrated on simulated racks of seed 940 000 (not the benchmark's): a tube's distance to its type's prototype
+    # from other racks is ~1.8 units (p99 ~7, the lit centre of a clipped yellow cap); the closest look-alike,
+    # lithium vs heparin green, lies ~9 from heparin's prototype (p5 7.8), the red sizes ~13.
+    threshold: float = 7.0
+    spread_factor: float = 2.5  # a type whose own tubes spread more gets a wider limit
     grouping: str = "agglomerative"  # or "hdbscan"
-    group_threshold: float = 6.0
+    group_threshold: float = 7.0
 
 
 def match_known(F: np.ndarray, prototypes: np.ndarray, spreads: np.ndarray, config: OpenSetConfig = OpenSetConfig()

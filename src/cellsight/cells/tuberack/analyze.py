@@ -18,7 +18,7 @@ from cellsight.core.frame import RGBDFrame, load_frame
 from cellsight.core.geometry import project_points, transform_points
 from cellsight.core.rack import RackModel
 from cellsight.core.transforms import invert
-from cellsight.recognize.features import cap_features
+from cellsight.recognize.features import FEATURE_VERSION, cap_features, plate_colour, view_gains
 from cellsight.recognize.library import Observation, TypeLibrary
 from cellsight.recognize.openset import OpenSetConfig, group_unknowns, match_known
 
@@ -27,6 +27,7 @@ from cellsight.recognize.openset import OpenSetConfig, group_unknowns, match_kno
 class AnalyzeConfig:
     method: str = "auto"
     caps: CapConfig = field(default_factory=CapConfig)
+    views_per_slot: int = 3  # local views each cap is measured in (the least occluded measurement is kept)
     openset: OpenSetConfig = field(default_factory=OpenSetConfig)
 
 
@@ -40,13 +41,13 @@ def load_scan(path: str | os.PathLike[str]) -> tuple[RGBDFrame, list[tuple[str, 
     return load_frame(p), []
 
 
-def _best_views(slots: list[tuple[int, int]], views: list[tuple[str, RGBDFrame]], rack: RackModel,
-                T_world_rack: np.ndarray) -> dict[str, list[tuple[int, int]]]:
-    """Each slot goes to the local view that sees its axis closest to the image centre (and inside the image)."""
-    out: dict[str, list[tuple[int, int]]] = {}
+def _ranked_views(slots: list[tuple[int, int]], views: list[tuple[str, RGBDFrame]], rack: RackModel,
+                  T_world_rack: np.ndarray, k: int) -> dict[tuple[int, int], list[str]]:
+    """For each slot, up to ``k`` local views that see its axis inside the image, closest to the centre first."""
+    out: dict[tuple[int, int], list[str]] = {}
     for r, c in slots:
         p_w = transform_points(T_world_rack, rack.slot_centers()[r, c][None])
-        best, best_d = None, np.inf
+        scored = []
         for name, f in views:
             if f.T_world_camera is None:
                 continue
@@ -54,11 +55,43 @@ def _best_views(slots: list[tuple[int, int]], views: list[tuple[str, RGBDFrame]]
             u, v = uv[0]
             K = f.intrinsics
             if z[0] > 0 and 0 <= u < K.width and 0 <= v < K.height:
-                d = float(np.hypot(u - K.cx, v - K.cy))
-                if d < best_d:
-                    best, best_d = name, d
-        if best is not None:
-            out.setdefault(best, []).append((r, c))
+                scored.append((float(np.hypot(u - K.cx, v - K.cy)), name))
+        if scored:
+            out[(r, c)] = [name for _, name in sorted(scored)[:k]]
+    return out
+
+
+def measure_caps(g: RGBDFrame, views: list[tuple[str, RGBDFrame]], rack: RackModel, T_world_rack: np.ndarray,
+                 slots: list[tuple[int, int]], config: AnalyzeConfig = AnalyzeConfig()
+                 ) -> dict[tuple[int, int], tuple[Cap, np.ndarray]]:
+    """Cap and feature vector of each slot. A slot is measured in each of its ``config.views_per_slot`` best local
+    views and the least occluded extraction (most cap points) is kept: a taller neighbour can hide part of a cap in
+    one view and not in the next. Slots no local view sees are measured in the global view. Colours are corrected
+    per view by the rack plate (``features.view_gains``)."""
+    ranked = _ranked_views(slots, views, rack, T_world_rack, config.views_per_slot) if views else {}
+    frames = dict(views)
+    jobs: dict[str, list[tuple[int, int]]] = {}
+    for slot, names in ranked.items():
+        for name in names:
+            jobs.setdefault(name, []).append(slot)
+    remaining = [s for s in slots if s not in ranked]
+    if remaining:  # no local view for these slots: measure them in the global view
+        g_posed = g if g.T_world_camera is not None else RGBDFrame(g.intrinsics, g.rgb, g.depth_m, np.eye(4))
+        frames["<global>"] = g_posed
+        jobs["<global>"] = remaining
+    gains = view_gains({name: plate_colour(frames[name], rack, T_world_rack) for name in jobs})
+    best: dict[tuple[int, int], tuple[Cap, str]] = {}
+    for name, sl in jobs.items():
+        for cap in extract_caps(frames[name], rack, T_world_rack, sl, config.caps):
+            key = (cap.row, cap.col)
+            if key not in best or cap.n_points > best[key][0].n_points:
+                best[key] = (cap, name)
+    out = {}
+    for key, (cap, name) in best.items():
+        rgb = frames[name].rgb
+        if rgb is None:
+            raise InputError("type recognition needs rgb.png in the views")
+        out[key] = (cap, cap_features(rgb, cap, gains[name]))
     return out
 
 
@@ -66,6 +99,8 @@ def analyze_scan(path: str | os.PathLike[str], rack: RackModel, library: TypeLib
                  scan_id: str | None = None, config: AnalyzeConfig = AnalyzeConfig()) -> dict[str, Any]:
     """Occupancy + cap measurements + tube types for a scan; updates ``library`` (one transaction) when given."""
     t0 = time.perf_counter()
+    if library is not None:
+        library.check_features(FEATURE_VERSION)
     g, views = load_scan(path)
     occ = estimate_occupancy(g, rack, config.method)
     result = occ.to_json()
@@ -74,20 +109,8 @@ def analyze_scan(path: str | os.PathLike[str], rack: RackModel, library: TypeLib
     T_world_cam = g.T_world_camera if g.T_world_camera is not None else np.eye(4)
     T_world_rack = T_world_cam @ occ.pose.T_camera_rack
     slots = [(s.row, s.col) for s in occ.slots if s.occupied]
-    caps: dict[tuple[int, int], tuple[Cap, np.ndarray]] = {}
-    frames = dict(views)
-    assignment = _best_views(slots, views, rack, T_world_rack) if views else {}
-    remaining = [s for s in slots if not any(s in v for v in assignment.values())]
-    jobs = [(frames[name], sl) for name, sl in assignment.items()]
-    if remaining:  # no local view for these slots: measure them in the global view
-        g_posed = g if g.T_world_camera is not None else RGBDFrame(g.intrinsics, g.rgb, g.depth_m, T_world_cam)
-        jobs.append((g_posed, remaining))
     t1 = time.perf_counter()
-    for f, sl in jobs:
-        for cap in extract_caps(f, rack, T_world_rack, sl, config.caps):
-            if f.rgb is None:
-                raise InputError("type recognition needs rgb.png in the views")
-            caps[(cap.row, cap.col)] = (cap, cap_features(f.rgb, cap))
+    caps = measure_caps(g, views, rack, T_world_rack, slots, config)
     t2 = time.perf_counter()
     keys = sorted(caps)
     F = np.array([caps[k][1] for k in keys], np.float32).reshape(len(keys), -1)
