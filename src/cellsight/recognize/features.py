@@ -40,8 +40,10 @@ SCALE = np.array([1.0, 1.0, 0.1, 0.5, 1.0, 1.0, 0.1, 0.5, 0.2, 0.3, 0.3], np.flo
 #: 8-bit values at or above this count as clipped; a region's clipped pixels are left out when MIN_PIXELS
 #: others remain in it.
 CLIPPED, MIN_PIXELS = 250, 20
-#: Chroma at which a cap's hue counts fully (below it the hue's weight falls linearly to zero at grey).
-FULL_CHROMA = 0.3
+CLIPPED_CHROMA = 0.25
+#: Chroma at which a cap's hue counts fully; below it the hue's weight falls linearly to zero at GREY_CHROMA (a
+#: white ring picks up a little colour from its surroundings, and the hue of that colour is noise).
+FULL_CHROMA, GREY_CHROMA = 0.3, 0.1
 
 
 def srgb_to_linear(x: np.ndarray) -> np.ndarray:
@@ -59,7 +61,8 @@ def colour_stats(linear: np.ndarray) -> np.ndarray:
     chroma = (mx - mn) / max(mx, 1e-4)
     hsv = cv2.cvtColor(np.clip(m, 0, None).astype(np.float32)[None, None], cv2.COLOR_RGB2HSV)[0, 0]
     h = np.deg2rad(float(hsv[0]))  # OpenCV's float HSV: hue in degrees, the same angle as max/min hue
-    radius = np.rad2deg(1.0) / HUE_SIGMA_DEG * min(1.0, chroma / FULL_CHROMA)
+    weight = float(np.clip((chroma - GREY_CHROMA) / (FULL_CHROMA - GREY_CHROMA), 0.0, 1.0))
+    radius = np.rad2deg(1.0) / HUE_SIGMA_DEG * weight
     return np.array([radius * np.cos(h), radius * np.sin(h), chroma, np.log(max(m.mean(), 1e-4))], np.float32)
 
 
@@ -103,17 +106,16 @@ def cap_features(rgb: np.ndarray, cap: Cap, gain: np.ndarray | None = None) -> n
     r_px = np.hypot(xs - u, ys - v)
     R = max(float(np.percentile(r_px, 97)), 1.0)
 
-    in_sel, out_sel = r_px < 0.45 * R, (r_px > 0.6 * R) & (r_px <= 0.85 * R)
+    in_sel, out_sel = r_px < 0.45 * R, (r_px > 0.7 * R) & (r_px <= 0.95 * R)
     in_ok, out_ok = (in_sel & ok).sum() >= MIN_PIXELS, (out_sel & ok).sum() >= MIN_PIXELS
-    # A region that is clipped throughout (the lit centre of a bright yellow cap) takes the other region's colour:
-    # clipped values carry a hue that depends on how strongly they are clipped, i.e. on the lamp.
-    if in_ok or not out_ok:
-        inner = colour_stats(lin[in_sel & ok] if in_ok else lin[in_sel])
-    if out_ok or not in_ok:
-        outer = colour_stats(lin[out_sel & ok] if out_ok else lin[out_sel])
-    if not in_ok and out_ok:
+    inner = colour_stats(lin[in_sel & ok] if in_ok else lin[in_sel])
+    outer = colour_stats(lin[out_sel & ok] if out_ok else lin[out_sel])
+    # A region clipped throughout keeps its colour when it is clipped white (all channels: a white ring is white).
+    # Clipped but coloured (the lit centre of a bright yellow cap: red and green clipped, blue not), its hue depends
+    # on how strongly the lamp clipped it, so it takes the other region's colour.
+    if not in_ok and out_ok and inner[2] > CLIPPED_CHROMA:
         inner = outer
-    if not out_ok and in_ok:
+    if not out_ok and in_ok and outer[2] > CLIPPED_CHROMA:
         outer = inner
     f = np.concatenate([inner, outer, [cap.diameter_mm, cap.height_above_rack_mm, cap.relief_mm]]).astype(np.float32)
     return f / SCALE
