@@ -76,3 +76,12 @@ def test_center_loss_prefers_the_target():
     bad = np.full((1, 2, 16, 16), -8.0, np.float32)
     tt = torch.from_numpy(t)
     assert float(center_loss(torch.from_numpy(good), tt)) < 0.01 < float(center_loss(torch.from_numpy(bad), tt))
+
+
+def test_reusing_a_missing_heatmap_network_is_a_one_line_error(tmp_path, capsys):
+    from cellsight.cli.main import main
+
+    rc = main(["train", "screws", "--out", str(tmp_path / "m"), "--centers-from", str(tmp_path / "nothing")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == 3 and len(err) == 1 and "no screw_centers.onnx to reuse" in err[0]
+    assert not (tmp_path / "m").exists()  # refused before anything was rendered or written

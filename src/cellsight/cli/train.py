@@ -93,6 +93,8 @@ def screws(
     centers: bool = typer.Option(True, "--centers/--no-centers", help="Train the centre-heatmap network first "
                                  "(the third candidate source and a second score)."),
     center_epochs: int = typer.Option(30, "--center-epochs", min=1),
+    centers_from: Path | None = typer.Option(None, "--centers-from", help="Reuse the heatmap network of this "
+                                             "model folder instead of training one."),
     seed: int = typer.Option(0, "--seed"),
 ) -> None:
     """Screw detector models on simulated drives: the centre-heatmap network, then the screw / artefact CNN
@@ -101,7 +103,7 @@ def screws(
     from cellsight.train.screws import train
 
     m = train(out, drives, val, epochs, seed=seed, centers=centers, center_epochs=center_epochs,
-              progress=progress, log=say)
+              centers_from=centers_from, progress=progress, log=say)
     cm = m["val_confusion"]
     nets = "screw_centers.onnx, screw_cnn_a.onnx and screw_cnn_b.onnx" if centers else \
         "screw_cnn_a.onnx and screw_cnn_b.onnx"

@@ -9,6 +9,7 @@ their box IoU with a visible GT head is >= 0.5; torch is seeded.
 from __future__ import annotations
 
 import json
+import shutil
 import textwrap
 import time
 from collections.abc import Callable
@@ -269,13 +270,19 @@ def choose_center_weight(model_dir: Path, scenes: list[Path], weights: tuple[flo
 
 def train(out_dir: str | Path, n_train: int = 240, n_val: int = 40, epochs: int = 24, batch: int = 128,
           lr: float = 3e-3, seed: int = 0, data_dir: str | Path | None = None, centers: bool = True,
-          center_epochs: int = 30, progress: Callable | None = None, log: Callable = print) -> dict[str, Any]:
-    """Train the centre-heatmap network (``centers``), then the classifier ensemble on the candidates of every
-    source, then pick the heatmap's share of the final score on the validation drives."""
+          center_epochs: int = 30, centers_from: str | Path | None = None, progress: Callable | None = None,
+          log: Callable = print) -> dict[str, Any]:
+    """Train the centre-heatmap network (``centers``; or reuse the one in ``centers_from``), then the classifier
+    ensemble on the candidates of every source, then pick the heatmap's share of the final score on the validation
+    drives."""
     import torch
 
     from cellsight.cells.disassembly.screw_centers import CENTER_MODEL
 
+    if centers and centers_from is not None and not (Path(centers_from) / CENTER_MODEL).is_file():
+        from cellsight.core.errors import InputError
+
+        raise InputError(f"{centers_from}: no {CENTER_MODEL} to reuse (--centers-from)")
     torch.manual_seed(seed)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -284,10 +291,18 @@ def train(out_dir: str | Path, n_train: int = 240, n_val: int = 40, epochs: int 
     train_scenes = ensure_drives(n_train, TRAIN_SEED, data / "train", progress)
     val_scenes = ensure_drives(n_val, VAL_SEED, data / "val", progress)
     t_render = time.time() - t0
-    center_metrics, center_model = None, None
-    if centers:
+    center_metrics, center_model, t_centers = None, None, 0.0
+    if centers and centers_from is not None:  # reuse a trained heatmap network (and its card entry)
+        src = Path(centers_from)
+        if src.resolve() != out.resolve():
+            shutil.copyfile(src / CENTER_MODEL, out / CENTER_MODEL)
+        prev = src / "metrics.json"
+        center_metrics = json.loads(prev.read_text()).get("centers") if prev.is_file() else None
+        center_model = out
+    elif centers:
         center_metrics = train_centers(out, train_scenes, val_scenes, center_epochs, seed=seed, log=log)
         center_model = out
+        t_centers = center_metrics["train_s"]
     elif (out / CENTER_MODEL).exists():
         (out / CENTER_MODEL).unlink()  # a stale network would be used by the detector with these classifiers
     t1 = time.time()
@@ -337,7 +352,7 @@ def train(out_dir: str | Path, n_train: int = 240, n_val: int = 40, epochs: int 
         got = OnnxModel(path).run(Xva).reshape(-1)
         models[kind] = {"parity": float(np.abs(ref - got).max()), "bytes": path.stat().st_size,
                         "params": sum(p.numel() for p in model.parameters()), "val_prob": 1 / (1 + np.exp(-got))}
-    t_train = time.time() - t0 - t_data - (center_metrics or {}).get("train_s", 0.0)
+    t_train = time.time() - t0 - t_data - t_centers
     # The ensemble's weighted sum: the weight of model "a" chosen on the validation crops (log-loss), within
     # 0.2-0.8 so that both models vote (an ensemble, as in the paper, not a model selection).
     pa, pb = models["a"]["val_prob"], models["b"]["val_prob"]
