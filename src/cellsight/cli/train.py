@@ -89,7 +89,7 @@ def screws(
     out: Path = typer.Option(Path("models_out/screws"), "--out", help="Folder for the two ONNX models and the card."),
     drives: int = typer.Option(240, "--drives", min=4, help="Training drives (simulated)."),
     val: int = typer.Option(40, "--val", min=2, help="Validation drives."),
-    epochs: int = typer.Option(24, "--epochs", min=1),
+    epochs: int = typer.Option(36, "--epochs", min=1, help="Epochs per classifier model."),
     centers: bool = typer.Option(True, "--centers/--no-centers", help="Train the centre-heatmap network first "
                                  "(the third candidate source and a second score)."),
     center_epochs: int = typer.Option(30, "--center-epochs", min=1),
@@ -103,7 +103,7 @@ def screws(
     from cellsight.train.screws import train
 
     m = train(out, drives, val, epochs, seed=seed, centers=centers, center_epochs=center_epochs,
-              centers_from=centers_from, progress=progress, log=say)
+              centers_from=centers_from, progress=progress, log=say, command=command_line())
     cm = m["val_confusion"]
     nets = "screw_centers.onnx, screw_cnn_a.onnx and screw_cnn_b.onnx" if centers else \
         "screw_cnn_a.onnx and screw_cnn_b.onnx"

@@ -271,7 +271,7 @@ def choose_center_weight(model_dir: Path, scenes: list[Path], weights: tuple[flo
 def train(out_dir: str | Path, n_train: int = 240, n_val: int = 40, epochs: int = 24, batch: int = 128,
           lr: float = 3e-3, seed: int = 0, data_dir: str | Path | None = None, centers: bool = True,
           center_epochs: int = 30, centers_from: str | Path | None = None, progress: Callable | None = None,
-          log: Callable = print) -> dict[str, Any]:
+          log: Callable = print, command: str | None = None) -> dict[str, Any]:
     """Train the centre-heatmap network (``centers``; or reuse the one in ``centers_from``), then the classifier
     ensemble on the candidates of every source, then pick the heatmap's share of the final score on the validation
     drives."""
@@ -367,6 +367,7 @@ def train(out_dir: str | Path, n_train: int = 240, n_val: int = 40, epochs: int 
     if centers:
         log(f"heatmap share of the score {w_c:g} (validation AP@0.5 by share: {aps})")
     metrics = {
+        "command": command or "cellsight train screws --out DIR",
         "center_weight": w_c, "val_ap50_by_center_weight": aps, "centers": center_metrics,
         "val_accuracy_ensemble": round((cm["tp"] + cm["tn"]) / max(len(Yva), 1), 5), "val_confusion": cm,
         "ensemble_weights": [w_a, round(1 - w_a, 4)],
@@ -401,9 +402,9 @@ def write_card(path: Path, m: dict[str, Any]) -> None:
   all 7 brands; flat and tilted table): {m['train_crops']} crops, {m['train_screws']} screws (IoU >= 0.5 with a
   visible GT head; candidates at IoU 0.42-0.5 left out), positives oversampled; augmentation: any rotation, blur,
   exposure, JPEG. Validation: {m['val_crops']} crops from {m['n_val_drives']} drives of seed {m['val_seed']}.
-- **Training**: `cellsight train screws --out DIR` (AdamW, one-cycle lr {m['lr']}, batch {m['batch']},
-  {m['epochs']} epochs per model, seed {m['seed']}, torch {m['torch']}, CPU). Data {m['data_s']} s + training
-  {m['train_s']} s on the 2-core CI-class machine, {m['date']}.
+- **Training**: `{m.get('command', 'cellsight train screws --out DIR')}` (AdamW, one-cycle lr {m['lr']},
+  batch {m['batch']}, {m['epochs']} epochs per model, seed {m['seed']}, torch {m['torch']}, CPU). Data
+  {m['data_s']} s + training {m['train_s']} s on the 2-core CI-class machine, {m['date']}.
 - **Validation (Table 2 layout, ensemble, threshold 0.5)**: TP {cm['tp']}, TN {cm['tn']}, FP {cm['fp']},
   FN {cm['fn']}; accuracy {m['val_accuracy_ensemble']:.4f} (a {m['val_accuracy']['a']:.4f}, b
   {m['val_accuracy']['b']:.4f}). Paper: 988 TP, 3254 TN, 12 FP, 31 FN (99.0 %).
