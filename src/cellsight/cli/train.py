@@ -98,7 +98,7 @@ def screws(
     seed: int = typer.Option(0, "--seed"),
 ) -> None:
     """Screw detector models on simulated drives: the centre-heatmap network, then the screw / artefact CNN
-    ensemble on the candidates of every source (about 25 minutes on 2 cores, plus rendering on a fresh run)."""
+    ensemble on the candidates of every source (about 30 minutes on 2 cores, plus rendering on a fresh run)."""
     _need_torch()
     from cellsight.train.screws import train
 
