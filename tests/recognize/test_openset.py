@@ -13,7 +13,7 @@ from cellsight.core.errors import UsageError
 from cellsight.core.frame import load_frame
 from cellsight.core.rack import RackModel
 from cellsight.recognize.features import NAMES, cap_features
-from cellsight.recognize.openset import OpenSetConfig, group_unknowns, match_known
+from cellsight.recognize.openset import OpenSetConfig, assign, group_unknowns, match_known
 from cellsight.sim.scenes.tuberack import TubeRackConfig, write_tuberack_scan
 
 
@@ -27,6 +27,23 @@ def test_match_within_the_calibrated_distance_only():
     assert (j == -1).all()
     with pytest.raises(UsageError):
         match_known(F, np.zeros((1, 3)), np.zeros(1))
+
+
+def test_assign_by_tubes_or_by_groups():
+    """A look-alike cluster 8 units from a known prototype, its tubes scattered by 2: matched tube by tube, some
+    fall inside the limit of 7; matched by their group's mean, none does. The known type's own tubes match both
+    ways, and the unknown tubes form one new group."""
+    P, spread = np.zeros((1, 2)), np.array([0.5])
+    own = np.array([[0.5, 0.3], [-0.4, 0.6], [0.2, -0.7]])
+    new = np.array([[8.0, 0.0]]) + np.array([[-2.0, 0.0], [2.0, 0.0], [0.0, 1.5], [-1.5, -1.0], [1.5, -0.5]])
+    F = np.concatenate([own, new])
+    cfg = OpenSetConfig(threshold=7.0, spread_factor=2.5, group_threshold=7.0)
+    j, g = assign(F, P, spread, cfg)
+    assert (j[:3] == 0).all() and (j[3:] == 0).any()  # tube by tube: a look-alike tube is absorbed
+    j, g = assign(F, P, spread, OpenSetConfig(threshold=7.0, spread_factor=2.5, group_threshold=7.0, order="groups"))
+    assert (j[:3] == 0).all() and (j[3:] == -1).all() and len(set(g[3:])) == 1 and (g[:3] == -1).all()
+    with pytest.raises(UsageError):
+        assign(F, P, spread, OpenSetConfig(order="sideways"))
 
 
 @pytest.mark.parametrize("grouping", ["hdbscan", "agglomerative"])

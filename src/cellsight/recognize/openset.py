@@ -9,6 +9,11 @@ paper's choice — its noise points become single-tube types). On four simulated
 (serum red 13x100 / 16x100, heparin / lithium green), average linkage recovered the true grouping in all four
 (adjusted Rand 1.0); HDBSCAN reached 0.66-1.0 (with 2-4 tubes per type its density estimate is fragile), which is
 the paper's own finding that a more flexible clustering was needed.
+
+``OpenSetConfig.order = "groups"`` groups a scan's tubes first and matches each group's mean instead. On the
+calibration racks (the tube-types benchmark protocol with seed 940 000, one repetition) it did slightly worse than the
+default "tubes": 97.6 % matching / 94.3 % new-type against 98.3 % / 95.2 % (a group can pull a stray tube of
+another type along with it).
 """
 
 from __future__ import annotations
@@ -29,6 +34,9 @@ class OpenSetConfig:
     spread_factor: float = 2.5  # a type whose own tubes spread more gets a wider limit
     grouping: str = "agglomerative"  # or "hdbscan"
     group_threshold: float = 7.0
+    # "tubes": each tube is matched on its own, the unmatched ones are grouped (the paper's order). "groups": the
+    # scan's tubes are grouped first and each group's mean is matched, so n tubes of a type average their noise.
+    order: str = "tubes"
 
 
 def match_known(F: np.ndarray, prototypes: np.ndarray, spreads: np.ndarray, config: OpenSetConfig = OpenSetConfig()
@@ -71,3 +79,24 @@ def group_unknowns(F: np.ndarray, config: OpenSetConfig = OpenSetConfig()) -> np
             nxt += 1
         return labels
     raise UsageError(f"unknown grouping {config.grouping!r}; choose agglomerative or hdbscan")
+
+
+def assign(F: np.ndarray, prototypes: np.ndarray, spreads: np.ndarray, config: OpenSetConfig = OpenSetConfig()
+           ) -> tuple[np.ndarray, np.ndarray]:
+    """(index of the matched prototype or -1, new-type group or -1) for each row of F, in ``config.order``."""
+    F = np.asarray(F, np.float32).reshape(len(F), -1)
+    if config.order == "tubes":
+        j, _ = match_known(F, prototypes, spreads, config)
+        unknown = np.flatnonzero(j < 0)
+        groups = np.full(len(F), -1)
+        if len(unknown):
+            groups[unknown] = group_unknowns(F[unknown], config)
+        return j, groups
+    if config.order == "groups":
+        labels = group_unknowns(F, config)
+        j = np.full(len(F), -1)
+        for g in np.unique(labels):
+            sel = labels == g
+            j[sel] = match_known(F[sel].mean(axis=0, keepdims=True), prototypes, spreads, config)[0][0]
+        return j, np.where(j < 0, labels, -1)
+    raise UsageError(f"unknown order {config.order!r}; choose tubes or groups")

@@ -20,7 +20,7 @@ from cellsight.core.rack import RackModel
 from cellsight.core.transforms import invert
 from cellsight.recognize.features import FEATURE_VERSION, cap_features, plate_colour, view_gains
 from cellsight.recognize.library import Observation, TypeLibrary
-from cellsight.recognize.openset import OpenSetConfig, group_unknowns, match_known
+from cellsight.recognize.openset import OpenSetConfig, assign
 
 
 @dataclass(frozen=True)
@@ -118,12 +118,9 @@ def analyze_scan(path: str | os.PathLike[str], rack: RackModel, library: TypeLib
     new_ids: set[int] = set()
     if library is not None and keys:
         known = [t for t in library.types() if t.prototype.size == F.shape[1]]
-        j, _ = match_known(F, np.array([t.prototype for t in known]).reshape(len(known), F.shape[1]),
+        j, groups = assign(F, np.array([t.prototype for t in known]).reshape(len(known), F.shape[1]),
                            np.array([t.spread for t in known]), config.openset)
-        unknown = np.flatnonzero(j < 0)
-        groups = group_unknowns(F[unknown], config.openset) if len(unknown) else np.zeros(0, int)
-        gmap = dict(zip(unknown.tolist(), groups.tolist()))
-        obs = [Observation(k[0], k[1], F[i], type_id=known[j[i]].id if j[i] >= 0 else None, group=gmap.get(i, -1))
+        obs = [Observation(k[0], k[1], F[i], type_id=known[j[i]].id if j[i] >= 0 else None, group=int(groups[i]))
                for i, k in enumerate(keys)]
         before = {t.id for t in library.types()}
         ids = dict(library.record_scan(scan_id or str(Path(path).resolve()), obs))
