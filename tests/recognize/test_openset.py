@@ -113,3 +113,28 @@ def test_a_look_alike_of_a_known_type_is_new(cap_sets):
         j_known, _ = match_known(K, proto, spread)
         j_new, _ = match_known(F[T == new], proto, spread)
         assert (j_known == 0).mean() >= 0.9 and (j_new == -1).all(), (known, j_known, j_new)
+
+
+def test_view_gains_bring_each_view_to_the_scans_mean_plate():
+    from cellsight.recognize.features import view_gains
+
+    g = view_gains({"a": np.array([0.2, 0.4, 0.8]), "b": np.array([0.8, 0.4, 0.2]), "c": None})
+    mean = np.sqrt(np.array([0.2, 0.4, 0.8]) * np.array([0.8, 0.4, 0.2]))
+    np.testing.assert_allclose(g["a"] * [0.2, 0.4, 0.8], mean, rtol=1e-6)
+    np.testing.assert_allclose(g["b"] * [0.8, 0.4, 0.2], mean, rtol=1e-6)
+    assert g["c"] is None
+    assert view_gains({"a": np.ones(3)}) == {"a": None}  # one view: nothing to compare with
+
+
+def test_hue_ignores_intensity_and_white_highlights():
+    from cellsight.recognize.features import colour_stats
+
+    green = np.array([[0.02, 0.26, 0.065]] * 30, np.float32)
+    a = colour_stats(green)
+    b = colour_stats(0.3 * green)  # a dimmer lamp
+    c = colour_stats(green + 0.05)  # a white highlight added to every channel
+    np.testing.assert_allclose(a[:2] / np.linalg.norm(a[:2]), b[:2] / np.linalg.norm(b[:2]), atol=1e-4)
+    np.testing.assert_allclose(a[:2] / np.linalg.norm(a[:2]), c[:2] / np.linalg.norm(c[:2]), atol=1e-4)
+    np.testing.assert_allclose(a[:3], b[:3], atol=1e-4)  # hue and chroma unchanged; only lightness moves
+    grey = colour_stats(np.array([[0.5, 0.52, 0.5]] * 30, np.float32))
+    assert np.allclose(grey[:2], 0.0)  # a near-grey cap's hue weighs nothing

@@ -27,6 +27,10 @@ import cv2
 import numpy as np
 
 from cellsight.cells.tuberack.caps import Cap
+from cellsight.core.frame import RGBDFrame
+from cellsight.core.geometry import transform_points
+from cellsight.core.rack import RackModel
+from cellsight.core.transforms import invert
 
 FEATURE_VERSION = "cap-v2"
 NAMES = ("hue_x_in", "hue_y_in", "chroma_in", "light_in", "hue_x_out", "hue_y_out", "chroma_out", "light_out",
@@ -66,30 +70,27 @@ def colour_stats(linear: np.ndarray) -> np.ndarray:
     return np.array([radius * np.cos(h), radius * np.sin(h), chroma, np.log(max(m.mean(), 1e-4))], np.float32)
 
 
-def plate_colour(frame: object, rack: object, T_world_rack: np.ndarray, tolerance_m: float = 0.002
+def plate_colour(frame: RGBDFrame, rack: RackModel, T_world_rack: np.ndarray, tolerance_m: float = 0.002
                  ) -> np.ndarray | None:
     """Median linear RGB (3,) of the rack's top plate seen in a view (points on the plate, away from every hole and
     from the rim), or None when fewer than 50 plate pixels are in view."""
-    from cellsight.core.geometry import transform_points
-    from cellsight.core.transforms import invert
-
-    if frame.rgb is None or frame.depth_m is None or frame.T_world_camera is None:  # type: ignore[attr-defined]
+    if frame.rgb is None or frame.depth_m is None or frame.T_world_camera is None:
         return None
-    xyz = frame.xyz()  # type: ignore[attr-defined]
+    xyz = frame.xyz()
     valid = np.isfinite(xyz[..., 2])
     vy, vx = np.nonzero(valid)
-    P = transform_points(invert(np.asarray(T_world_rack, float)) @ frame.T_world_camera, xyz[valid])  # type: ignore
-    px, py = rack.pitch_mm[0] / 1000, rack.pitch_mm[1] / 1000  # type: ignore[attr-defined]
-    col = np.clip(np.rint(P[:, 0] / px + (rack.cols - 1) / 2), 0, rack.cols - 1)  # type: ignore[attr-defined]
-    row = np.clip(np.rint((rack.rows - 1) / 2 - P[:, 1] / py), 0, rack.rows - 1)  # type: ignore[attr-defined]
-    sxy = rack.slot_xy(row, col)  # type: ignore[attr-defined]
+    P = transform_points(invert(np.asarray(T_world_rack, float)) @ frame.T_world_camera, xyz[valid])
+    px, py = rack.pitch_mm[0] / 1000, rack.pitch_mm[1] / 1000
+    col = np.clip(np.rint(P[:, 0] / px + (rack.cols - 1) / 2), 0, rack.cols - 1)
+    row = np.clip(np.rint((rack.rows - 1) / 2 - P[:, 1] / py), 0, rack.rows - 1)
+    sxy = rack.slot_xy(row, col)
     d = np.hypot(P[:, 0] - sxy[..., 0], P[:, 1] - sxy[..., 1])
-    hx, hy = rack.size_mm[0] / 2000 - 0.004, rack.size_mm[1] / 2000 - 0.004  # type: ignore[attr-defined]
-    sel = (np.abs(P[:, 2] - rack.top_height_mm / 1000) < tolerance_m)  # type: ignore[attr-defined]
-    sel &= (d > rack.slot_diameter_mm / 2000 + 0.0015) & (np.abs(P[:, 0]) < hx) & (np.abs(P[:, 1]) < hy)  # type: ignore
+    hx, hy = rack.size_mm[0] / 2000 - 0.004, rack.size_mm[1] / 2000 - 0.004
+    sel = np.abs(P[:, 2] - rack.top_height_mm / 1000) < tolerance_m
+    sel &= (d > rack.slot_diameter_mm / 2000 + 0.0015) & (np.abs(P[:, 0]) < hx) & (np.abs(P[:, 1]) < hy)
     if sel.sum() < 50:
         return None
-    rgb = frame.rgb[vy[sel], vx[sel]].astype(np.float32) / 255.0  # type: ignore[attr-defined]
+    rgb = frame.rgb[vy[sel], vx[sel]].astype(np.float32) / 255.0
     return np.median(srgb_to_linear(rgb), axis=0)
 
 
