@@ -26,6 +26,7 @@ import numpy as np
 from cellsight.cells.disassembly.screw_centers import decode, get_center_model
 from cellsight.cells.disassembly.screw_data import SCREW_STAGES, load_top, work_distance_m
 from cellsight.cells.disassembly.screws import (
+    MODEL_DIR,
     ScrewConfig,
     Screws,
     center_output,
@@ -36,6 +37,9 @@ from cellsight.cells.disassembly.screws import (
 
 EVAL_SEED = 340_000  # fresh: 330_000 was looked at while fixing the scale hypotheses
 FULL = "all candidates (hough + blobs + heatmap) + cnn ensemble (ours)"
+#: The classifier ensemble trained on Hough + blob candidates alone (``train screws --no-centers``), for the
+#: paper-design rows.
+BASELINE_DIR = MODEL_DIR.parent / "screws_baseline"
 
 
 def coco_ap50(gts: list[np.ndarray], dets: list[Screws]) -> float:
@@ -107,10 +111,13 @@ def run(out: Path, n: int = 30, quick: bool = False,
     gts = [g for _, _, g in data]
     cfg = ScrewConfig()
     has_centers = get_center_model(cfg.model_dir) is not None
+    # The paper-design rows use the classifier trained on their own candidates when it is installed.
+    base = replace(cfg, centers=False, model_dir=BASELINE_DIR) if (BASELINE_DIR / "screw_cnn_a.onnx").is_file() \
+        else replace(cfg, centers=False)
     variants: dict[str, dict[str, Any]] = {
         "hough only (no classifier)": dict(sources="hough", classify=False),
-        "hough + cnn ensemble (paper)": dict(sources="hough", classify=True),
-        "hough + blobs + cnn ensemble": dict(sources="all", classify=True, config=replace(cfg, centers=False))}
+        "hough + cnn ensemble (paper)": dict(sources="hough", classify=True, config=base),
+        "hough + blobs + cnn ensemble": dict(sources="all", classify=True, config=base)}
     if has_centers:
         variants["heatmap network alone (peaks, no classifier)"] = dict(heatmap_only=True)
     variants[FULL] = dict(sources="all", classify=True)

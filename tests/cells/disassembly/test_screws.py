@@ -114,3 +114,15 @@ def test_shipped_detector_finds_screws_on_unseen_drives(held_out):
     assert precision_recall(gts, raw)[0] < p
     d = dets[0].to_json()
     assert {"center_px", "radius_px", "score", "box_xyxy"} <= set(d[0])
+
+
+@pytest.mark.skipif(not (S.MODEL_DIR.parent / "screws_baseline" / "screw_cnn_a.onnx").is_file(),
+                    reason="baseline classifier not shipped")
+def test_the_baseline_classifier_loads_and_scores_crops():
+    from cellsight.bench.disassembly_screws import BASELINE_DIR
+
+    clf = S.ScrewClassifier(BASELINE_DIR)
+    img, circles = _disks()
+    p = clf(S.crops(img, np.column_stack([circles, np.ones(len(circles))])))
+    assert p.shape == (len(circles),) and ((p >= 0) & (p <= 1)).all()
+    assert clf.weights.sum() == pytest.approx(1.0)
