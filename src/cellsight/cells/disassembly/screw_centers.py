@@ -96,7 +96,6 @@ def decode(out: np.ndarray, scale: float, shape: tuple[int, int], threshold: flo
     if len(ys) > max_peaks:
         keep = np.argsort(-hm[ys, xs])[:max_peaks]
         ys, xs = ys[keep], xs[keep]
-    H, W = hm.shape
     padded = np.pad(hm, 1)
     win = np.stack([padded[ys + 1 + dy, xs + 1 + dx] for dy in (-1, 0, 1) for dx in (-1, 0, 1)], 1)
     off = np.array([(dy, dx) for dy in (-1, 0, 1) for dx in (-1, 0, 1)], float)
