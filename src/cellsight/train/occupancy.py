@@ -66,30 +66,13 @@ def train(out_dir: str | Path, n_train: int = 2400, n_val: int = 240, epochs: in
     Xva, Yva = generate(n_val, VAL_SEED, None, progress)
     t_data = time.time() - t0
     model = build_model()
-    opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=1e-4)
-    steps = epochs * ((2 * n_train + batch - 1) // batch)
-    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=steps)
-    loss_fn = torch.nn.BCEWithLogitsLoss()
     Xf, Yf = _flip(Xtr, Ytr)
     Xall, Yall = torch.from_numpy(np.concatenate([Xtr, Xf])), torch.from_numpy(np.concatenate([Ytr, Yf]))
-    gen = torch.Generator().manual_seed(seed)
-    history = []
-    for ep in range(epochs):
-        model.train()
-        perm = torch.randperm(len(Xall), generator=gen)
-        tot = 0.0
-        for s in range(0, len(perm), batch):
-            idx = perm[s:s + batch]
-            opt.zero_grad()
-            loss = loss_fn(model(Xall[idx]), Yall[idx])
-            loss.backward()
-            opt.step()
-            sched.step()
-            tot += float(loss.detach()) * len(idx)
-        acc, exact = evaluate_torch(model, Xva, Yva)
-        history.append({"epoch": ep + 1, "train_loss": round(tot / len(perm), 5), "val_slot_accuracy": acc,
-                        "val_exact_match": exact})
-        log(f"epoch {ep + 1}/{epochs}: loss {tot / len(perm):.4f}, val slot accuracy {acc:.4f}, exact {exact:.3f}")
+
+    def evaluate(m: Any) -> dict[str, Any]:
+        return dict(zip(("val_slot_accuracy", "val_exact_match"), evaluate_torch(m, Xva, Yva)))
+
+    history = fit_bce(model, Xall, Yall, epochs, batch, lr, seed, evaluate, log)
     t_train = time.time() - t0 - t_data
     model.eval()
     onnx_path = out / "occupancy_cnn.onnx"
@@ -215,10 +198,11 @@ def dihedral(x: Any, gen: Any) -> Any:
     return x
 
 
-def _fit_slots(model: Any, X: Any, Y: Any, epochs: int, batch: int, lr: float, seed: int,
-               evaluate: Callable[[Any], dict[str, Any]], log: Callable, pct_start: float = 0.3
-               ) -> list[dict[str, Any]]:
-    """AdamW + one-cycle over ``epochs`` with dihedral augmentation; ``evaluate(model)`` after every epoch."""
+def fit_bce(model: Any, X: Any, Y: Any, epochs: int, batch: int, lr: float, seed: int,
+            evaluate: Callable[[Any], dict[str, Any]], log: Callable, pct_start: float = 0.3,
+            augment: Callable[[Any, Any], Any] | None = None) -> list[dict[str, Any]]:
+    """BCE on logits, AdamW + one-cycle over ``epochs``, ``augment(batch, generator)`` on every batch when given;
+    ``evaluate(model)`` after every epoch. Returns the per-epoch history."""
     import torch
 
     opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=1e-4)
@@ -233,9 +217,11 @@ def _fit_slots(model: Any, X: Any, Y: Any, epochs: int, batch: int, lr: float, s
         tot = 0.0
         for s in range(0, len(perm), batch):
             idx = perm[s:s + batch]
-            xb = dihedral(X[idx].float(), gen)
+            xb = X[idx].float()
+            if augment is not None:
+                xb = augment(xb, gen)
             opt.zero_grad()
-            loss = loss_fn(model(xb)[:, 0], Y[idx])
+            loss = loss_fn(model(xb).reshape(Y[idx].shape), Y[idx])
             loss.backward()
             opt.step()
             sched.step()
@@ -298,8 +284,8 @@ def train_slots(out_dir: str | Path, n_train: int = 800, n_val: int = 240, epoch
         acc, exact = slot_accuracy(slot_logits_torch(m, Xva), Yva)
         return {"val_slot_accuracy": acc, "val_exact_match": exact}
 
-    history = _fit_slots(model, torch.from_numpy(Xtr), torch.from_numpy(Ytr), epochs, batch, lr, seed, evaluate,
-                         log)
+    history = fit_bce(model, torch.from_numpy(Xtr), torch.from_numpy(Ytr), epochs, batch, lr, seed, evaluate, log,
+                      augment=dihedral)
     t_train = time.time() - t0 - t_data
     onnx_path = out / "occupancy_slots.onnx"
     parity = export_slot_model(model, onnx_path, Xva[:512])
@@ -525,8 +511,8 @@ def finetune(dataset_dirs: list[str | Path], out_dir: str | Path, epochs: int = 
         return {"heldout_slot_accuracy": acc, "heldout_exact_match": exact}
 
     t1 = time.time()
-    history = _fit_slots(model, torch.from_numpy(rec.X[tr_patch]), torch.from_numpy(rec.Y[tr_patch]), epochs,
-                         batch, lr, seed, evaluate, log, pct_start=0.15)
+    history = fit_bce(model, torch.from_numpy(rec.X[tr_patch]), torch.from_numpy(rec.Y[tr_patch]), epochs, batch,
+                      lr, seed, evaluate, log, pct_start=0.15, augment=dihedral)
     t_train = time.time() - t1
     out.mkdir(parents=True, exist_ok=True)
     onnx_path = out / "occupancy_slots.onnx"
