@@ -8,17 +8,20 @@ Pixel (u, v) is the ray through the pixel centre at integer (u, v) (OpenCV conve
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
 
 from cellsight.core.camera import CameraIntrinsics
-from cellsight.sim import textures
+from cellsight.sim import _kernels, textures
 from cellsight.sim.primitives import Mesh
 from cellsight.sim.scene import Scene, View
 from cellsight.sim.textures import KINDS
 
+#: At most this many of the largest flat rectangles in a scene are intersected analytically (each costs every ray).
+MAX_QUADS = 4
 #: Shadow-ray origin offset along the normal (metres): well above float32 precision at 1 m, far below any feature.
 SHADOW_EPS = 2e-5
 
@@ -29,6 +32,10 @@ class RenderConfig:
 
     rgb: bool = True
     shadows: bool = True
+    # Shadow rays on every shadow_step-th pixel; pixels between them whose surrounding samples lie on the same body
+    # and agree take their state, all others get their own ray. 1 = a ray per pixel. With 2, only a shadow (or a
+    # gap in one) narrower than 2 px that falls between samples on one body can be lost.
+    shadow_step: int = 2
     exposure: float = 1.0
     exposure_jitter: float = 0.0  # std of log-gain
     wb_jitter: float = 0.0  # std of per-channel log-gain (green fixed)
@@ -58,8 +65,8 @@ class RenderOutput:
 
 @lru_cache(maxsize=16)
 def _pixel_directions_cached(K: CameraIntrinsics) -> tuple[np.ndarray, np.ndarray]:
-    d = np.ascontiguousarray(pixel_directions(K).T)  # (3, N)
-    return d, (1.0 / np.sqrt((d * d).sum(axis=0))).astype(np.float32)
+    d = pixel_directions(K)  # (N, 3)
+    return d, (1.0 / np.sqrt((d * d).sum(axis=1))).astype(np.float32)
 
 
 def pixel_directions(K: CameraIntrinsics) -> np.ndarray:
@@ -82,10 +89,18 @@ class Renderer:
 
         self.scene = scene
         world = [b.mesh.transformed(np.asarray(b.T_world_body, float)) for b in scene.bodies]
-        merged = Mesh.concat(world)
+        # Large rectangles (tables, pallet decks, boards) are intersected analytically: in the ray-casting
+        # structure their huge triangles overlap every other node, and most pixels of a scene are table.
+        found = [(q, i) for i, q in enumerate(map(_quad, world)) if q is not None]
+        quads = sorted(found, key=lambda qi: -qi[0][1])[:MAX_QUADS]  # the largest ones
+        quad_ids = {i for _, i in quads}
+        self._quad = np.array([q[0] for q, _ in quads] or np.zeros((0, 4, 3)), np.float32).reshape(-1, 4, 3)
+        self._quad_body = np.array([i for _, i in quads], np.int32)
+        meshes = [(i, m) for i, m in enumerate(world) if i not in quad_ids]
+        merged = Mesh.concat([m for _, m in meshes])
         # One extra entry so that index 0 exists even for an empty scene (misses are masked anyway).
         self._tri_body = np.concatenate(
-            [np.full(len(m.triangles), i, np.int32) for i, m in enumerate(world)] + [np.array([len(world)], np.int32)]
+            [np.full(len(m.triangles), i, np.int32) for i, m in meshes] + [np.array([len(world)], np.int32)]
         )
         self._tri_normals = merged.normals[merged.triangles].astype(np.float32)  # (F, 3, 3)
         self._rc = o3d.t.geometry.RaycastingScene(nthreads=0)
@@ -94,6 +109,7 @@ class Renderer:
                 o3c.Tensor(merged.vertices.astype(np.float32)), o3c.Tensor(merged.triangles.astype(np.uint32))
             )
         self._o3c = o3c
+        self._local = threading.local()
         mats = [b.material for b in scene.bodies]
         self._albedo = np.array([m.albedo for m in mats] or np.zeros((0, 3)), np.float32).reshape(-1, 3)
         self._spec = np.array([m.specular for m in mats], np.float32)
@@ -126,21 +142,35 @@ class Renderer:
             self._tex_inv_scale[i], self._tex_strength[i] = 1.0 / m.texture_scale_m, m.texture_strength
             self._tex_off[i] = np.random.default_rng([m.texture_seed, i]).uniform(0, textures.PERIOD, 2)
         self._textured = bool((self._tex_kind >= 0).any())
-        self._albedo_T = np.ascontiguousarray(self._albedo.T)
         self._images = [(i, b) for i, b in enumerate(scene.bodies) if b.material.image is not None]
         self._image_lin = {i: _srgb_to_linear_u8(b.material.image) for i, b in self._images}
-        self._tex_a_T, self._tex_b_T = np.ascontiguousarray(self._tex_a.T), np.ascontiguousarray(self._tex_b.T)
+        # Tiles as 8-bit (256 kB each, they stay in cache); the 1/255 step is far below the texture contrast.
+        self._tiles = np.stack([np.round(textures.tile(k) * 255).astype(np.uint8) for k in KINDS])
+        # Highlights below 1e-4 of their peak are skipped: n.h below 1e-4 ** (1 / shininess).
+        self._spec_cut = np.where(self._spec > 0, np.float32(1e-4) ** (1 / self._shin), 2).astype(np.float32)
+        self._tri_normals = np.ascontiguousarray(self._tri_normals)
 
-    def _rays(self, origins: np.ndarray, dirs: np.ndarray) -> object:
-        """Open3D ray tensor (M, 6) from SoA origins (3,) or (3, M) and directions (3, M)."""
-        rays = np.empty((dirs.shape[1], 6), np.float32)
-        rays[:, :3] = origins.T if origins.ndim == 2 else origins
-        rays[:, 3:] = dirs.T
-        return self._o3c.Tensor(rays)
+    def _shadow_pass(self, counts: list[int], width: int, rays: np.ndarray, index: np.ndarray, state: np.ndarray
+                     ) -> None:
+        """Cast the shadow rays packed per row chunk (``counts`` from ``_kernels.run``; chunk k starts at its first
+        row x width) and record lit (1) / occluded (2) in ``state``."""
+        starts = _kernels.chunk_bounds(len(state) // width, 64)[:-1] * width
+        for a, m in zip(starts, counts):
+            if m:
+                occ = self._rc.test_occlusions(self._o3c.Tensor.from_numpy(rays[a:a + m]), tnear=0.0, tfar=1.0)
+                _kernels.scatter_occlusion(occ.numpy(), index[a:a + m], rays[a:a + m], self._quad, state)
 
-    def _occluded(self, origins: np.ndarray, dirs: np.ndarray) -> np.ndarray:
-        """Shadow rays: True where something lies between origin and origin + dir (dir length = distance)."""
-        return self._rc.test_occlusions(self._rays(origins, dirs), tnear=0.0, tfar=1.0).numpy().astype(bool)
+    def _workspace(self, n: int, lights: int) -> dict[str, np.ndarray]:
+        """Scratch arrays for an n-pixel frame, kept between renders: touching freshly allocated pages costs more
+        than the kernels that fill them. One set per thread, so concurrent renders do not share them."""
+        ws = getattr(self._local, "ws", None)
+        if ws is None or len(ws["body"]) != n or len(ws["shadowed"]) != lights:
+            ws = {"rays": np.empty((n, 6), np.float32), "shadow_rays": np.empty((n, 6), np.float32),
+                  "body": np.empty(n, np.int32), "index": np.empty(n, np.int64),
+                  "shadowed": np.empty((lights, n), np.uint8), "blur": np.empty((n, 3), np.float32),
+                  **{k: np.empty((n, 3), np.float32) for k in ("n", "geo_n", "p", "vdir", "albedo", "lin")}}
+            self._local.ws = ws
+        return ws
 
     def _sample_image(self, i: int, body: object, p_world: np.ndarray) -> np.ndarray:
         """Linear albedo (3, M) of an image-textured body at world points (3, M): bilinear lookup in the image
@@ -164,110 +194,89 @@ class Renderer:
 
     def render(self, view: View, config: RenderConfig = RenderConfig(), rng: np.random.Generator | None = None
                ) -> RenderOutput:
-        # Arrays are laid out (3, N) (structure of arrays): row-wise arithmetic on contiguous rows is several
-        # times faster than on (N, 3) columns.
+        # One ray cast, one compiled pass for the surface (normals, hit points, textured albedo), one shadow-ray
+        # cast per light, one compiled shading pass; per-pixel arrays are (N, 3) rows, the image layout.
         K, T = view.intrinsics, np.asarray(view.T_world_camera, float)
         H, W = K.height, K.width
-        R = T[:3, :3].astype(np.float32)
+        N = H * W
+        R = np.ascontiguousarray(T[:3, :3], np.float32)
         dirs_c, inv_len = _pixel_directions_cached(K)
-        dirs_w = R @ dirs_c
-        origin = T[:3, 3].astype(np.float32)
-        ans = self._rc.cast_rays(self._rays(origin, dirs_w))
-        t = ans["t_hit"].numpy()
-        ok = np.isfinite(t)
-        depth = np.where(ok, t, np.nan).astype(np.float32).reshape(H, W)
-        t0 = np.where(ok, t, 0.0).astype(np.float32)
-        prim = np.where(ok, ans["primitive_ids"].numpy(), 0).astype(np.int64)
-        body = np.where(ok, np.take(self._tri_body, prim), self._nb)  # sentinel row = background
-        inst, cls = np.take(self._inst, body), np.take(self._cls, body)
-
-        view_dir = dirs_w * inv_len
-        geo_n = np.ascontiguousarray(ans["primitive_normals"].numpy().T)
-        geo_n *= np.where(_dot(geo_n, view_dir) > 0, np.float32(-1), np.float32(1))
-        n = geo_n.copy()
-        smooth = np.flatnonzero(ok & np.take(self._tri_smooth, prim))
-        if len(smooth):
-            # Interpolated normals from the barycentric coordinates (Embree's: p = (1-u-v) v0 + u v1 + v v2).
-            uv = ans["primitive_uvs"].numpy()[smooth]
-            bary = np.empty((len(smooth), 3), np.float32)
-            bary[:, 1:] = uv
-            bary[:, 0] = 1.0 - uv[:, 0] - uv[:, 1]
-            ns = np.einsum("ijk,ij->ki", self._tri_normals[prim[smooth]], bary)
-            ns *= 1.0 / np.maximum(np.sqrt(_dot(ns, ns)), 1e-12)
-            ns *= np.where(_dot(ns, view_dir[:, smooth]) > 0, np.float32(-1), np.float32(1))  # seen from behind
-            n[:, smooth] = ns
-        cos_inc = np.abs(_dot(n, view_dir))
-        normals = R.T @ n  # world -> camera frame
-        normals[:, ~ok] = 0
-        p = origin[:, None] + dirs_w * t0
-
-        albedo = np.take(self._albedo_T, body, axis=1)
-        if self._textured:
-            kind = np.take(self._tex_kind, body)
-            factor = np.ones(len(t), np.float32)
-            for k_i, k_name in enumerate(KINDS):
-                sel = np.flatnonzero(kind == k_i)
-                if len(sel) == 0:
-                    continue
-                b = body[sel]
-                ps = p[:, sel]
-                inv_s = np.take(self._tex_inv_scale, b)
-                pa = _dot(ps, np.take(self._tex_a_T, b, axis=1)) * inv_s + np.take(self._tex_off[:, 0], b)
-                pb = _dot(ps, np.take(self._tex_b_T, b, axis=1)) * inv_s + np.take(self._tex_off[:, 1], b)
-                factor[sel] = 1.0 + np.take(self._tex_strength, b) * (2.0 * textures.sample(k_name, pa, pb) - 1.0)
-            albedo *= factor
-            np.clip(albedo, 0.0, 1.0, out=albedo)
-
+        ws = self._workspace(N, len(self.scene.lights))
+        rays = ws["rays"]
+        _kernels.run(_kernels.primary_rays, N, T[:3, 3].astype(np.float32), R, dirs_c, rays)
+        ans = self._rc.cast_rays(self._o3c.Tensor.from_numpy(rays))
+        body, n, geo_n, p, vdir, albedo = (ws[k] for k in ("body", "n", "geo_n", "p", "vdir", "albedo"))
+        depth, cos_inc, normals = np.empty(N, np.float32), np.empty(N, np.float32), np.empty((N, 3), np.float32)
+        inst, cls = np.empty(N, np.uint16), np.empty(N, np.uint16)
+        hits = sum(_kernels.run(
+            _kernels.surface, N, ans["t_hit"].numpy(), ans["primitive_ids"].numpy(), ans["primitive_uvs"].numpy(),
+            ans["primitive_normals"].numpy(), rays, inv_len, R, self._tri_body, self._tri_smooth, self._tri_normals,
+            self._quad, self._quad_body,
+            self._nb, self._albedo, self._tex_kind, self._tex_a, self._tex_b, self._tex_inv_scale,
+            self._tex_strength, self._tex_off, self._tiles, np.float32(textures.RES), self._inst, self._cls,
+            body, depth, n, geo_n, p, vdir, albedo, normals, cos_inc, inst, cls))
         for i, b in self._images:
             sel = np.flatnonzero(body == i)
             if len(sel):
-                albedo[:, sel] = self._sample_image(i, b, p[:, sel])
-        lin = albedo * np.asarray(self.scene.ambient, np.float32)[:, None]
-        spec_total = np.zeros(len(t), np.float32)
-        spec_gain, shin = np.take(self._spec, body), np.take(self._shin, body)
-        metal = np.take(self._metal, body)
-        spec_color = np.where(metal, albedo, np.float32(1.0)) if metal.any() else None
-        for light in self.scene.lights:
-            col = np.asarray(light.color, np.float32) * np.float32(light.intensity)
-            if light.kind == "point":
-                L = np.asarray(light.position, np.float32)[:, None] - p
-                inv_d = 1.0 / np.maximum(np.sqrt(_dot(L, L)), 1e-6)
-                l = L * inv_d
-                E = inv_d * inv_d
+                albedo[sel] = self._sample_image(i, b, p[sel].T).T
+        lights = self.scene.lights
+        light_pos = np.zeros((len(lights), 3), np.float32)
+        light_point = np.array([li.kind == "point" for li in lights], np.bool_)
+        light_col = np.array([np.asarray(li.color, np.float32) * np.float32(li.intensity) for li in lights],
+                             np.float32).reshape(-1, 3)
+        for j, li in enumerate(lights):
+            if li.kind == "point":
+                light_pos[j] = li.position
             else:
-                dvec = -np.asarray(light.direction, np.float32)
-                dvec /= np.linalg.norm(dvec)
-                l = np.repeat(dvec[:, None], len(t), axis=1)
-                L = l * np.float32(100.0)
-                E = np.ones(len(t), np.float32)
-            ndl = _dot(n, l)
-            lit = (ndl > 0) & ok
-            if config.shadows and lit.any():
-                if lit.mean() > 0.6:  # cheaper to cast every pixel's shadow ray than to gather the lit ones
-                    lit &= ~self._occluded(p + geo_n * np.float32(SHADOW_EPS), L)
-                else:
-                    li = np.flatnonzero(lit)
-                    occ = self._occluded(p[:, li] + geo_n[:, li] * np.float32(SHADOW_EPS), L[:, li])
-                    lit[li[occ]] = False
-            E = np.where(lit, E, np.float32(0.0))
-            h = l - view_dir
-            h *= 1.0 / np.maximum(np.sqrt(_dot(h, h)), 1e-12)
-            ndh = np.clip(_dot(n, h), 0.0, 1.0)
-            s = spec_gain * np.power(ndh, shin) * E
-            spec_total += s * float(col.mean())
-            diffuse = np.maximum(ndl, 0) * E
-            shade = albedo * diffuse + (s if spec_color is None else spec_color * s)
-            lin += shade * col[:, None]
-        lin[:, ~ok] = np.asarray(self.scene.background, np.float32)[:, None]
-        w = np.array([0.2126, 0.7152, 0.0722], np.float32)
-        albedo_lum = w @ albedo
-        albedo_lum[~ok] = 0
-        lum = (w @ lin).reshape(H, W)
-        rgb = camera_model(np.ascontiguousarray(lin.T).reshape(H, W, 3), config, rng) if config.rgb else None
+                d = -np.asarray(li.direction, np.float64)
+                light_pos[j] = d / np.linalg.norm(d)
+        shadowed = ws["shadowed"]
+        shadowed[:] = 0
+        if config.shadows and hits:
+            srays, index = ws["shadow_rays"], ws["index"]
+            step = max(1, int(config.shadow_step))
+            for j in range(len(lights)):
+                args = (W, step, body, self._nb, n, geo_n, p, light_pos[j], bool(light_point[j]),
+                        np.float32(SHADOW_EPS))
+                self._shadow_pass(_kernels.run(_kernels.shadow_rays, H, *args, srays, index, min_split=64),
+                                  W, srays, index, shadowed[j])
+                if step > 1:
+                    counts = _kernels.run(_kernels.shadow_refine, H, *args, shadowed[j], srays, index, min_split=64)
+                    self._shadow_pass(counts, W, srays, index, shadowed[j])
+        lin = ws["lin"]
+        spec_total, lum, albedo_lum = (np.empty(N, np.float32) for _ in range(3))
+        _kernels.run(_kernels.shade, N, body, self._nb, n, p, vdir, albedo, self._spec, self._shin, self._spec_cut,
+                     self._metal,
+                     np.asarray(self.scene.ambient, np.float32), np.asarray(self.scene.background, np.float32),
+                     light_pos, light_point, light_col, shadowed, lin, spec_total, lum, albedo_lum)
+        rgb = camera_model(lin.reshape(H, W, 3), config, rng, ws) if config.rgb else None
         return RenderOutput(
-            depth, np.ascontiguousarray(normals.T).reshape(H, W, 3), inst.reshape(H, W), cls.reshape(H, W), rgb,
-            albedo_lum.reshape(H, W), spec_total.reshape(H, W), lum, np.where(ok, cos_inc, 0).reshape(H, W),
+            depth.reshape(H, W), normals.reshape(H, W, 3), inst.reshape(H, W), cls.reshape(H, W), rgb,
+            albedo_lum.reshape(H, W), spec_total.reshape(H, W), lum.reshape(H, W), cos_inc.reshape(H, W),
         )
+
+
+def _quad(mesh: Mesh) -> tuple[np.ndarray, float] | None:
+    """A mesh that is one flat parallelogram (4 vertices, 2 triangles meeting on a diagonal, one normal) as
+    ((4, 3) [corner, unit normal, dual edge vectors f1, f2], area), else None. A point q lies on it when
+    0 <= (q - corner) . f_k <= 1 for both k."""
+    v, tri = mesh.vertices, mesh.triangles
+    if len(v) != 4 or len(tri) != 2 or np.abs(mesh.normals - mesh.normals[0]).max() > 1e-9:
+        return None
+    far = int(np.argmax(np.linalg.norm(v - v[0], axis=1)))
+    a, b = (k for k in range(1, 4) if k != far)
+    e1, e2 = v[a] - v[0], v[b] - v[0]
+    size = max(np.linalg.norm(e1), np.linalg.norm(e2))
+    nrm = np.cross(e1, e2)
+    area = float(np.linalg.norm(nrm))
+    shared = set(tri[0]) & set(tri[1])
+    if (area < 1e-12 or np.linalg.norm(v[far] - v[a] - v[b] + v[0]) > 1e-9 * max(size, 1.0)
+            or shared not in ({0, far}, {a, b}) or abs(np.dot(nrm / area, mesh.normals[0])) < 1 - 1e-9):
+        return None
+    g = np.array([[e1 @ e1, e1 @ e2], [e1 @ e2, e2 @ e2]])
+    gi = np.linalg.inv(g)
+    f1, f2 = gi[0, 0] * e1 + gi[0, 1] * e2, gi[1, 0] * e1 + gi[1, 1] * e2
+    return np.stack([v[0], nrm / area, f1, f2]), area
 
 
 def _srgb_to_linear_u8(img: np.ndarray) -> np.ndarray:
@@ -275,13 +284,20 @@ def _srgb_to_linear_u8(img: np.ndarray) -> np.ndarray:
     return np.where(x <= 0.04045, x / 12.92, ((x + 0.055) / 1.055) ** 2.4).astype(np.float32)
 
 
-def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """Column-wise dot product of two (3, N) arrays."""
-    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+def standard_normal(rng: np.random.Generator, shape: tuple[int, ...], out: np.ndarray | None = None) -> np.ndarray:
+    """float32 N(0, 1) samples, seeded from ``rng``: OpenCV's generator, ~5x faster than NumPy's normal here."""
+    import cv2
+
+    out = np.empty(shape, np.float32) if out is None else out.reshape(shape)
+    cv2.setRNGSeed(int(rng.integers(1 << 31)))
+    cv2.randn(out, 0.0, 1.0)
+    return out
 
 
-def camera_model(linear: np.ndarray, config: RenderConfig, rng: np.random.Generator | None) -> np.ndarray:
-    """Linear RGB (H, W, 3) -> 8-bit sRGB-like image: gain and white balance, blur, noise, gamma, quantisation."""
+def camera_model(linear: np.ndarray, config: RenderConfig, rng: np.random.Generator | None,
+                 workspace: dict[str, np.ndarray] | None = None) -> np.ndarray:
+    """Linear RGB (H, W, 3) -> 8-bit sRGB-like image: gain and white balance, blur, noise, gamma, quantisation.
+    ``workspace`` (the renderer's scratch arrays) only saves allocations."""
     import cv2
 
     rng = rng or np.random.default_rng(0)
@@ -291,18 +307,19 @@ def camera_model(linear: np.ndarray, config: RenderConfig, rng: np.random.Genera
     if config.wb_jitter > 0:
         wb = np.exp(rng.normal(0, config.wb_jitter, 3)).astype(np.float32)
         gain *= wb / wb[1]
-    img = linear * gain
+    # The blur is linear and per channel, so it commutes with the gain, which the compiled pass applies.
+    img = linear
     if config.blur_sigma_px > 0:
-        img = cv2.GaussianBlur(img, (0, 0), config.blur_sigma_px)
+        dst = workspace["blur"].reshape(linear.shape) if workspace is not None else None
+        img = cv2.GaussianBlur(img, (0, 0), config.blur_sigma_px, dst=dst)
+    flat = np.ascontiguousarray(img, np.float32).reshape(-1, 3)
+    noise = np.empty((0, 3), np.float32)
     if config.read_noise > 0 or config.shot_noise > 0:
-        sigma = np.sqrt(np.float32(config.read_noise**2) + np.float32(config.shot_noise) * np.maximum(img, 0))
-        noise = np.empty(img.shape, np.float32)
-        cv2.setRNGSeed(int(rng.integers(1 << 31)))  # cv2.randn is ~5x faster than NumPy's normal here
-        cv2.randn(noise, 0.0, 1.0)
-        img = img + noise * sigma
-    levels = _GAMMA_LEVELS - 1
-    q = (np.clip(img, 0.0, 1.0) * levels + 0.5).astype(np.uint16)
-    return _gamma_lut(config.gamma)[q]
+        noise = standard_normal(rng, flat.shape, workspace["n"] if workspace is not None else None)
+    out = np.empty(flat.shape, np.uint8)
+    _kernels.run(_kernels.expose, len(flat), flat, gain, np.float32(config.read_noise**2),
+                 np.float32(config.shot_noise), noise, np.float32(_GAMMA_LEVELS - 1), _gamma_lut(config.gamma), out)
+    return out.reshape(linear.shape)
 
 
 _GAMMA_LEVELS = 4096

@@ -12,35 +12,21 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-import cv2
 import numpy as np
 
 from cellsight.core.camera import CameraIntrinsics
 from cellsight.core.errors import UsageError
-from cellsight.sim.render import RenderOutput
+from cellsight.sim import _kernels
+from cellsight.sim.render import RenderOutput, standard_normal
 
 
 def stereo_occlusion(depth_m: np.ndarray, fx: float, baseline_m: float) -> np.ndarray:
     """(H, W) bool: pixels of the left (reference) camera not visible from a second camera ``baseline_m`` to its
     right (+x): some pixel further right maps at or left of this one in the second image and is closer."""
-    z = np.nan_to_num(depth_m, nan=np.inf)
-    disp = np.where(np.isfinite(z), fx * baseline_m / z, 0.0)
-    xr = np.arange(z.shape[1], dtype=np.float64)[None, :] - disp
-    # Minimum of xr over all pixels strictly to the right: reverse cumulative minimum shifted by one.
-    rev_min = np.minimum.accumulate(xr[:, ::-1], axis=1)[:, ::-1]
-    right_min = np.concatenate([rev_min[:, 1:], np.full((z.shape[0], 1), np.inf)], axis=1)
-    return (right_min < xr - 0.5) & np.isfinite(z)
-
-
-def depth_edges(depth_m: np.ndarray, rel_jump: float = 0.02, width_px: int = 1) -> np.ndarray:
-    """(H, W) bool: pixels within ``width_px`` of a depth discontinuity larger than ``rel_jump`` x depth."""
-    z = np.nan_to_num(depth_m, nan=0.0).astype(np.float32)
-    k = np.ones((3, 3), np.uint8)
-    zmax, zmin = cv2.dilate(z, k), cv2.erode(z, k)
-    edge = (zmax - zmin) > rel_jump * np.maximum(z, 1e-3)
-    if width_px > 1:
-        edge = cv2.dilate(edge.astype(np.uint8), np.ones((2 * width_px - 1,) * 2, np.uint8)).astype(bool)
-    return edge
+    z = np.ascontiguousarray(depth_m, np.float64)
+    out = np.empty(z.shape, bool)
+    _kernels.run(_kernels.stereo_occlusion, z.shape[0], z, float(fx * baseline_m), out, min_split=64)
+    return out
 
 
 @dataclass(frozen=True)
@@ -80,6 +66,7 @@ class StereoSensor:
     dark_dropout: float = 0.85
     specular_saturation: float = 0.6
     edge_dropout: float = 0.5
+    edge_jump: float = 0.02  # a depth step above this fraction of z within 1 px counts as an edge
     grazing_cos: float = 0.12  # surfaces seen nearly edge-on do not match
     width: int = 640
     height: int = 480
@@ -93,23 +80,16 @@ class StereoSensor:
         return np.asarray(z_m) ** 2 * self.subpixel_sigma / (fx * self.baseline_m)
 
     def apply(self, out: RenderOutput, K: CameraIntrinsics, rng: np.random.Generator) -> np.ndarray:
-        z = out.depth_m
-        fb = K.fx * self.baseline_m
-        with np.errstate(divide="ignore", invalid="ignore"):
-            disp = fb / z
-        disp = disp + rng.standard_normal(z.shape, dtype=np.float32) * np.float32(self.subpixel_sigma)
-        disp = np.round(disp / self.disparity_step) * self.disparity_step
-        with np.errstate(divide="ignore", invalid="ignore"):
-            zn = (fb / disp).astype(np.float32)
-        bad = ~np.isfinite(z) | (disp <= 0)
-        bad |= (zn < self.z_min_m) | (zn > self.z_max_m)
-        bad |= stereo_occlusion(z, K.fx, self.baseline_m)
+        z = np.ascontiguousarray(out.depth_m, np.float32)
+        noise = standard_normal(rng, z.shape)
         u = rng.random(z.shape, dtype=np.float32)
-        bad |= depth_edges(z) & (u < self.edge_dropout)
-        bad |= (out.albedo_lum < self.dark_albedo) & (u < self.dark_dropout)
-        bad |= out.specular > self.specular_saturation
-        bad |= out.cos_incidence < self.grazing_cos
-        zn[bad] = np.nan
+        zn = np.empty(z.shape, np.float32)
+        _kernels.run(_kernels.stereo_depth, z.shape[0], z, noise, u, np.float32(self.edge_jump), out.albedo_lum,
+                     out.specular, out.cos_incidence, np.float32(K.fx * self.baseline_m),
+                     np.float32(self.subpixel_sigma), np.float32(self.disparity_step), np.float32(self.z_min_m),
+                     np.float32(self.z_max_m),
+                     np.float32(self.edge_dropout), np.float32(self.dark_albedo), np.float32(self.dark_dropout),
+                     np.float32(self.specular_saturation), np.float32(self.grazing_cos), zn, min_split=64)
         return zn
 
 
