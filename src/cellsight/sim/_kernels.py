@@ -13,6 +13,7 @@ Layouts: per-pixel vectors are (N, 3) float32 (row = pixel), the layout Open3D r
 from __future__ import annotations
 
 import os
+import threading
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
@@ -21,6 +22,15 @@ from numba import njit
 #: LLVM fast-math flags that keep NaN/inf semantics (the kernels test for misses with isfinite).
 _FAST = {"nsz", "arcp", "contract", "afn", "reassoc"}
 _POOL: ThreadPoolExecutor | None = None
+_POOL_LOCK = threading.Lock()
+
+
+def _forget_pool() -> None:  # a forked child inherits the pool object but none of its threads
+    global _POOL
+    _POOL = None
+
+
+os.register_at_fork(after_in_child=_forget_pool)
 _F0 = np.float32(0.0)
 _F1 = np.float32(1.0)
 
@@ -351,7 +361,8 @@ def stereo_depth(lo, hi, z, noise, u, edge_jump, albedo_lum, specular, cos_inc, 
 
 
 def chunk_bounds(n: int, min_split: int = 65536) -> np.ndarray:
-    """Row bounds of the chunks ``run`` splits n rows into: one per core (at most 8), one below ``min_split``."""
+    """Row bounds of the chunks ``run`` splits n rows into: two per core (at most 8 cores; smaller chunks balance
+    better), or one below ``min_split``."""
     k = min(os.cpu_count() or 1, 8)
     if k == 1 or n < min_split:
         return np.array([0, n], np.int64)
@@ -365,7 +376,8 @@ def run(kernel, n: int, *args, min_split: int = 65536) -> list:
     bounds = chunk_bounds(n, min_split)
     if len(bounds) == 2:
         return [kernel(0, n, *args)]
-    if _POOL is None:
-        _POOL = ThreadPoolExecutor(min(os.cpu_count() or 1, 8), thread_name_prefix="cellsight-render")
+    with _POOL_LOCK:
+        if _POOL is None:
+            _POOL = ThreadPoolExecutor(min(os.cpu_count() or 1, 8), thread_name_prefix="cellsight-render")
     futures = [_POOL.submit(kernel, int(lo), int(hi), *args) for lo, hi in zip(bounds[:-1], bounds[1:])]
     return [f.result() for f in futures]

@@ -37,6 +37,8 @@ class OccupancyConfig:
     min_cap_area_mm2: float = 12.0  # smallest visible cap-top patch kept as a cap
     split_distance_mm: float = 12.0  # touching caps: distance-transform peaks at least this far apart
     split_min_radius_mm: float = 3.0  # a peak must be this deep inside the plateau (caps are >= 14 mm wide)
+    same_cap_mm: float = 9.0  # a lower plateau this close to a higher one ...
+    same_cap_drop_m: float = 0.004  # ... and less than this below it is part of the same cap
     min_tube_diameter_mm: float = 12.0  # thinnest tube the rack is used with (sets the largest lean)
     assign_margin_mm: float = 1.5
     cap_margin_m: float = 0.0015  # a cap's points lie within its plateau's equivalent radius plus this
@@ -256,8 +258,23 @@ def cap_candidates(P: np.ndarray, rack: RackModel, config: OccupancyConfig, abov
     hmax = cv2.dilate(hmap, disk)
     plateau = ((hmap > 0) & (hmap >= hmax - config.cap_plateau_m)).astype(np.uint8)
     plateau = cv2.morphologyEx(plateau, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
-    return [((cx * res_m - sx), (cy * res_m - sy), hz, area) for cx, cy, hz, area in
+    caps = [((cx * res_m - sx), (cy * res_m - sy), hz, area) for cx, cy, hz, area in
             _split_plateaus(plateau, hmap, config)]
+    return _drop_lower_parts(caps, config)
+
+
+def _drop_lower_parts(caps: list[tuple[float, float, float, float]], config: OccupancyConfig
+                      ) -> list[tuple[float, float, float, float]]:
+    """Drop plateaus that are part of a higher cap: within ``same_cap_mm`` of it and less than ``same_cap_drop_m``
+    below (the ring of a raised-centre cap, seen beside its knob). Two caps' centres are at least a cap diameter
+    apart, so real neighbours are never dropped."""
+    keep = []
+    for x, y, h, a in caps:
+        part = any(math.hypot(x - ox, y - oy) < config.same_cap_mm / 1000 and 0 < oh - h < config.same_cap_drop_m
+                   for ox, oy, oh, _ in caps)
+        if not part:
+            keep.append((x, y, h, a))
+    return keep
 
 
 def assign_caps(caps: list[tuple[float, float, float, float]], rack: RackModel, config: OccupancyConfig,
