@@ -94,6 +94,12 @@ def plate_colour(frame: RGBDFrame, rack: RackModel, T_world_rack: np.ndarray, to
     return np.median(srgb_to_linear(rgb), axis=0)
 
 
+def clipped_fraction(rgb: np.ndarray, mask: np.ndarray) -> float:
+    """Fraction of the mask's pixels with a clipped channel (8-bit value >= ``CLIPPED``)."""
+    px = rgb[mask]
+    return float((px >= CLIPPED).any(axis=1).mean()) if len(px) else 0.0
+
+
 def cap_features(rgb: np.ndarray, cap: Cap, gain: np.ndarray | None = None) -> np.ndarray:
     """Scaled feature vector (len(NAMES),) of one extracted cap in its view's RGB image; ``gain`` (3,) multiplies
     the linear colour first (the view's plate correction, see ``view_gain``)."""

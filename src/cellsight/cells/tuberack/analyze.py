@@ -18,7 +18,7 @@ from cellsight.core.frame import RGBDFrame, load_frame
 from cellsight.core.geometry import project_points, transform_points
 from cellsight.core.rack import RackModel
 from cellsight.core.transforms import invert
-from cellsight.recognize.features import FEATURE_VERSION, cap_features, plate_colour, view_gains
+from cellsight.recognize.features import FEATURE_VERSION, cap_features, clipped_fraction, plate_colour, view_gains
 from cellsight.recognize.library import Observation, TypeLibrary
 from cellsight.recognize.openset import OpenSetConfig, assign
 
@@ -27,7 +27,7 @@ from cellsight.recognize.openset import OpenSetConfig, assign
 class AnalyzeConfig:
     method: str = "auto"
     caps: CapConfig = field(default_factory=CapConfig)
-    views_per_slot: int = 3  # local views each cap is measured in (the least occluded measurement is kept)
+    views_per_slot: int = 3  # local views each cap is measured in (the least occluded, least clipped one is kept)
     openset: OpenSetConfig = field(default_factory=OpenSetConfig)
 
 
@@ -65,9 +65,10 @@ def measure_caps(g: RGBDFrame, views: list[tuple[str, RGBDFrame]], rack: RackMod
                  slots: list[tuple[int, int]], config: AnalyzeConfig = AnalyzeConfig()
                  ) -> dict[tuple[int, int], tuple[Cap, np.ndarray]]:
     """Cap and feature vector of each slot. A slot is measured in each of its ``config.views_per_slot`` best local
-    views and the least occluded extraction (most cap points) is kept: a taller neighbour can hide part of a cap in
+    views and the least occluded, least clipped extraction is kept: a taller neighbour can hide part of a cap in
     one view and not in the next. Slots no local view sees are measured in the global view. Colours are corrected
-    per view by the rack plate (``features.view_gains``)."""
+    per view by the rack plate (``features.view_gains``). A view where the cap is clipped (a bright yellow under a
+    strong lamp has lost its hue) counts for less: the score is the cap's points x (1 - 0.9 x clipped fraction)."""
     ranked = _ranked_views(slots, views, rack, T_world_rack, config.views_per_slot) if views else {}
     frames = dict(views)
     jobs: dict[str, list[tuple[int, int]]] = {}
@@ -80,14 +81,16 @@ def measure_caps(g: RGBDFrame, views: list[tuple[str, RGBDFrame]], rack: RackMod
         frames["<global>"] = g_posed
         jobs["<global>"] = remaining
     gains = view_gains({name: plate_colour(frames[name], rack, T_world_rack) for name in jobs})
-    best: dict[tuple[int, int], tuple[Cap, str]] = {}
+    best: dict[tuple[int, int], tuple[float, Cap, str]] = {}
     for name, sl in jobs.items():
+        rgb = frames[name].rgb
         for cap in extract_caps(frames[name], rack, T_world_rack, sl, config.caps):
             key = (cap.row, cap.col)
-            if key not in best or cap.n_points > best[key][0].n_points:
-                best[key] = (cap, name)
+            score = cap.n_points * (1.0 - 0.9 * clipped_fraction(rgb, cap.mask)) if rgb is not None else cap.n_points
+            if key not in best or score > best[key][0]:
+                best[key] = (score, cap, name)
     out = {}
-    for key, (cap, name) in best.items():
+    for key, (_, cap, name) in best.items():
         rgb = frames[name].rgb
         if rgb is None:
             raise InputError("type recognition needs rgb.png in the views")
