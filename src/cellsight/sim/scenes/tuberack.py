@@ -8,7 +8,7 @@ same whatever N is, and adding local views does not change the global view.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -29,7 +29,7 @@ CLASSES = {0: "background", 1: "table", 2: "rack", 3: "tube", 4: "cap"}
 CLASS_ID = {v: k for k, v in CLASSES.items()}
 TABLE_ID, RACK_ID = 1, 2
 # Random streams (see module docstring).
-_SCENE, _GLOBAL_VIEW, _LOCAL_VIEW, _SENSOR = 0, 1, 2, 3
+_SCENE, _GLOBAL_VIEW, _LOCAL_VIEW, _SENSOR, _EXPOSURE = 0, 1, 2, 3, 4
 
 RACK_COLORS = {
     "white": (236, 236, 232), "grey": (150, 152, 158), "blue": (54, 88, 168), "green": (64, 146, 92),
@@ -69,6 +69,9 @@ class TubeRackConfig:
     lean_probability: float = 0.4  # share of tubes resting against the slot wall at maximum tilt
     image_size: tuple[int, int] | None = None  # (width, height); None = the sensor's default. Same field of view.
     rack_colors: tuple[str, ...] | None = None  # restrict the rack colours drawn (names of RACK_COLORS)
+    # The cell's exposure: a white surface at the rack's top images at this linear level (uniform in the range, per
+    # scene; the camera's exposure jitter comes on top). None keeps the raw light intensities.
+    white_level: tuple[float, float] | None = (0.75, 0.95)
     render: RenderConfig = field(default_factory=lambda: RenderConfig(
         exposure_jitter=0.12, wb_jitter=0.03, blur_sigma_px=0.6, read_noise=0.004, shot_noise=0.0006))
 
@@ -292,6 +295,25 @@ def _r6(v: np.ndarray) -> list[float]:
     return [round(float(x), 7) for x in v]
 
 
+def _set_exposure(scene: Scene, p_world: np.ndarray, white: float) -> None:
+    """Scale every light and the ambient term so that a white, upward-facing surface at ``p_world`` images at
+    ``white`` (linear, before the camera's own exposure jitter): the exposure an integrator sets once per cell so
+    the rack's white parts do not clip. Scaling the lights is the same as scaling the camera gain in a linear
+    renderer. Without it, bright caps clipped in some scenes (a yellow's red and green both at 1 reads as hue 60
+    instead of ~47 degrees) and not in others."""
+    e = float(np.mean(scene.ambient))
+    for li in scene.lights:
+        if li.kind == "point":
+            L = np.asarray(li.position, float) - p_world
+            d = float(np.linalg.norm(L))
+            e += li.intensity * max(0.0, L[2] / d) / d**2
+        else:
+            e += li.intensity * max(0.0, -float(li.direction[2]) / float(np.linalg.norm(li.direction)))
+    k = white / max(e, 1e-6)
+    scene.lights = [replace(li, intensity=li.intensity * k) for li in scene.lights]
+    scene.ambient = tuple(a * k for a in scene.ambient)
+
+
 def make_tuberack_scene(seed: int, index: int, config: TubeRackConfig | None = None,
                         rack: RackModel | None = None) -> TubeRackScene:
     """Build scene ``index`` of a run seeded ``seed`` (same result whatever the run's length)."""
@@ -354,6 +376,9 @@ def make_tuberack_scene(seed: int, index: int, config: TubeRackConfig | None = N
     amb = rng.uniform(0.15, 0.32)
     tint = 1 + rng.uniform(-0.06, 0.06, 3)
     scene.ambient = tuple(float(x) for x in amb * tint)
+    if config.white_level is not None:
+        _set_exposure(scene, T_world_rack[:3, 3] + [0.0, 0.0, rack.top_height_mm / 1000],
+                      float(_rng(seed, index, _EXPOSURE).uniform(*config.white_level)))
 
     sensor = get_sensor(config.sensor)
     meta = {"rack_color": rack_color_name, "table_texture": tspec["texture"], "n_lights": len(scene.lights),
