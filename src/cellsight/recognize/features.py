@@ -90,8 +90,11 @@ def plate_colour(frame: RGBDFrame, rack: RackModel, T_world_rack: np.ndarray, to
     sel &= (d > rack.slot_diameter_mm / 2000 + 0.0015) & (np.abs(P[:, 0]) < hx) & (np.abs(P[:, 1]) < hy)
     if sel.sum() < 50:
         return None
-    rgb = frame.rgb[vy[sel], vx[sel]].astype(np.float32) / 255.0
-    return np.median(srgb_to_linear(rgb), axis=0)
+    lin = srgb_to_linear(frame.rgb[vy[sel], vx[sel]].astype(np.float32) / 255.0)
+    # Only the lamp-lit part: tube shadows are lit by the (tinted) ambient alone, and how much of the plate they
+    # cover changes from view to view, which would move the median's colour.
+    lum = lin @ np.array([0.2126, 0.7152, 0.0722], np.float32)
+    return np.median(lin[lum >= np.percentile(lum, 50)], axis=0)
 
 
 def clipped_fraction(rgb: np.ndarray, mask: np.ndarray) -> float:
