@@ -41,8 +41,8 @@ $CS -q sim tuberack --n 1 --seed 12 --tubes 14:14 --types 3:3 \
 $CS tuberack analyze "$OUT/types_a/scene_00000" --library "$OUT/types.sqlite" --out "$OUT/types_a.json"
 $CS tuberack analyze "$OUT/types_b/scene_00000" --library "$OUT/types.sqlite" --out "$OUT/types_b.json"
 $CS types list --library "$OUT/types.sqlite"
-echo "(issue #5 is still open: a colour cast of the light can move a pale cap's hue, e.g. the lavender of the"
-echo " second, darker rack, so a known type can come back as a new id; 'cellsight types merge A B' joins them)"
+echo "(expected: the second rack brings back ids 1 and 2 and adds one new id for citrate_blue; if a known type ever"
+echo " comes back as a new id, 'cellsight types merge A B' joins them)"
 echo
 echo "== 7. Disassembly: one simulated hard drive (lid off): gaps from the 45-degree RGB-D camera, screws from the top camera"
 $CS -q sim hdd --n 1 --seed 5 --start 3 --stages lid_off --table flat --out "$OUT/hdd"
