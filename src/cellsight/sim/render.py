@@ -141,7 +141,6 @@ class Renderer:
             self._tex_a[i], self._tex_b[i] = a, bb
             self._tex_inv_scale[i], self._tex_strength[i] = 1.0 / m.texture_scale_m, m.texture_strength
             self._tex_off[i] = np.random.default_rng([m.texture_seed, i]).uniform(0, textures.PERIOD, 2)
-        self._textured = bool((self._tex_kind >= 0).any())
         self._images = [(i, b) for i, b in enumerate(scene.bodies) if b.material.image is not None]
         self._image_lin = {i: _srgb_to_linear_u8(b.material.image) for i, b in self._images}
         # Tiles as 8-bit (256 kB each, they stay in cache); the 1/255 step is far below the texture contrast.
@@ -162,7 +161,8 @@ class Renderer:
 
     def _workspace(self, n: int, lights: int) -> dict[str, np.ndarray]:
         """Scratch arrays for an n-pixel frame, kept between renders: touching freshly allocated pages costs more
-        than the kernels that fill them. One set per thread, so concurrent renders do not share them."""
+        than the kernels that fill them. One set per thread, so concurrent renders do not share them (~150 bytes
+        a pixel each, 45 MB at 640 x 480, freed with the renderer)."""
         ws = getattr(self._local, "ws", None)
         if ws is None or len(ws["body"]) != n or len(ws["shadowed"]) != lights:
             ws = {"rays": np.empty((n, 6), np.float32), "shadow_rays": np.empty((n, 6), np.float32),
