@@ -138,3 +138,14 @@ def test_hue_ignores_intensity_and_white_highlights():
     np.testing.assert_allclose(a[:3], b[:3], atol=1e-4)  # hue and chroma unchanged; only lightness moves
     grey = colour_stats(np.array([[0.5, 0.52, 0.5]] * 30, np.float32))
     assert np.allclose(grey[:2], 0.0)  # a near-grey cap's hue weighs nothing
+
+
+def test_clipped_fraction_counts_pixels_with_any_channel_at_the_limit():
+    from cellsight.recognize.features import CLIPPED, clipped_fraction
+
+    rgb = np.full((4, 4, 3), 120, np.uint8)
+    rgb[0, :2] = (CLIPPED, CLIPPED, 40)  # a yellow's lit centre: red and green clipped
+    mask = np.zeros((4, 4), bool)
+    mask[:2] = True
+    assert clipped_fraction(rgb, mask) == 0.25
+    assert clipped_fraction(rgb, np.zeros((4, 4), bool)) == 0.0

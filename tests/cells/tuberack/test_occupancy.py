@@ -290,3 +290,15 @@ def test_given_pose_skips_localisation(d405_scans, rack):
     scan = d405_scans[2]
     res = occupancy_geometric(scan.frame, rack, pose=scan.geometric.pose)
     assert res.pose is scan.geometric.pose and np.array_equal(res.occupancy, scan.geometric.occupancy)
+
+
+def test_a_raised_caps_ring_is_part_of_its_cap_but_neighbours_are_not():
+    from cellsight.cells.tuberack.occupancy import OccupancyConfig, _drop_lower_parts
+
+    cfg = OccupancyConfig()
+    knob = (0.0, 0.0, 0.0828, 39.5)
+    ring = (0.0, -0.0062, 0.0807, 12.0)  # 6 mm beside the knob, 2 mm lower: the same cap
+    neighbour = (0.0205, 0.0, 0.0828, 120.0)  # the next slot, same height
+    short_tube = (0.0, 0.0065, 0.0650, 30.0)  # close in x-y but 18 mm lower: a shorter tube's cap
+    kept = _drop_lower_parts([knob, ring, neighbour, short_tube], cfg)
+    assert kept == [knob, neighbour, short_tube]
