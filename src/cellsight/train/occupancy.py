@@ -89,10 +89,7 @@ def train(out_dir: str | Path, n_train: int = 2400, n_val: int = 240, epochs: in
     metrics = {
         "val_slot_accuracy": acc, "val_exact_match": exact, "onnx_torch_max_abs_diff": parity,
         "n_train": n_train, "n_val": n_val, "epochs": epochs, "batch": batch, "lr": lr, "seed": seed,
-        "train_seed": TRAIN_SEED, "val_seed": VAL_SEED, "train_rack_colors": list(TRAIN_RACK_COLORS),
-        "data_s": round(t_data, 1), "train_s": round(t_train, 1), "params": sum(p.numel() for p in model.parameters()),
-        "onnx_bytes": onnx_path.stat().st_size, "history": history, "date": time.strftime("%Y-%m-%d"),
-        "torch": torch.__version__,
+        **_run_record(model, onnx_path, t_data, t_train, history),
     }
     (out / "metrics.json").write_text(json.dumps(metrics, indent=1) + "\n")
     write_card(out / "MODEL_CARD.md", metrics)
@@ -296,14 +293,21 @@ def train_slots(out_dir: str | Path, n_train: int = 800, n_val: int = 240, epoch
         "design": "slots", "val_slot_accuracy": acc, "val_exact_match": exact, "onnx_torch_max_abs_diff": parity,
         "n_train": n_train, "n_val": n_val, "train_not_localised": fail_tr, "val_not_localised": fail_va,
         "train_patches": int(len(Xtr)), "epochs": epochs, "batch": batch, "lr": lr, "seed": seed,
-        "train_seed": TRAIN_SEED, "val_seed": VAL_SEED, "train_rack_colors": list(TRAIN_RACK_COLORS),
-        "data_s": round(t_data, 1), "train_s": round(t_train, 1), "params": sum(p.numel() for p in model.parameters()),
-        "onnx_bytes": onnx_path.stat().st_size, "history": history, "date": time.strftime("%Y-%m-%d"),
-        "torch": torch.__version__,
+        **_run_record(model, onnx_path, t_data, t_train, history),
     }
     (out / "metrics.json").write_text(json.dumps(metrics, indent=1) + "\n")
     write_slot_card(out / "MODEL_CARD.md", metrics)
     return metrics
+
+
+def _run_record(model: Any, onnx_path: Path, t_data: float, t_train: float, history: list) -> dict[str, Any]:
+    """The metrics fields every occupancy training run records (seeds, timing, size, history, versions)."""
+    import torch
+
+    return {"train_seed": TRAIN_SEED, "val_seed": VAL_SEED, "train_rack_colors": list(TRAIN_RACK_COLORS),
+            "data_s": round(t_data, 1), "train_s": round(t_train, 1),
+            "params": sum(p.numel() for p in model.parameters()), "onnx_bytes": onnx_path.stat().st_size,
+            "history": history, "date": time.strftime("%Y-%m-%d"), "torch": torch.__version__}
 
 
 def write_slot_card(path: Path, m: dict[str, Any]) -> None:
