@@ -39,21 +39,27 @@ def run(n_per_cell: int = 5, tube_counts: tuple[int, ...] = (10, 20, 30, 40), pr
             g, views = load_scan(out)
             occ = estimate_occupancy(g, rack)
             T_wr = g.T_world_camera @ occ.pose.T_camera_rack
-            covers = {name: json.loads((out / "local" / name / "meta.json").read_text())["covers"] for name, _ in views}
-            ok = total = 0
+            metas = {name: json.loads((out / "local" / name / "meta.json").read_text()) for name, _ in views}
+            occupied = [tuple(x) for m in metas.values() for x in m["covers"]]
+            ok = total = false = 0
             t_extract = 0.0
             for name, f in views:
-                slots = [tuple(x) for x in covers[name]]
+                slots = [tuple(x) for x in metas[name]["covers"]]
+                check = [tuple(x) for x in metas[name].get("checks", [])]
                 t0 = time.perf_counter()
-                caps = extract_caps(f, rack, T_wr, slots)
+                caps = extract_caps(f, rack, T_wr, slots, check=check, occupied=occupied)
                 t_extract += time.perf_counter() - t0
                 for cap in caps:
                     truth = gt["cap_center_world_m"][cap.row][cap.col]
-                    if truth is not None and np.linalg.norm(cap.center_world_m - np.array(truth)) < 0.002:
+                    if truth is None:
+                        false += 1
+                    elif np.linalg.norm(cap.center_world_m - np.array(truth)) < 0.002:
                         ok += 1
             total = int(np.sum(gt["occupancy"]))
-            d = rows.setdefault((n, planner), {"ok": [], "total": [], "motion": [], "ms_per_tube": [], "views": []})
+            d = rows.setdefault((n, planner), {"ok": [], "total": [], "motion": [], "ms_per_tube": [], "views": [],
+                                               "false": []})
             d["ok"].append(ok)
+            d["false"].append(false)
             d["total"].append(total)
             d["motion"].append(s["motion_s"])
             d["views"].append(s["views"])
@@ -62,6 +68,7 @@ def run(n_per_cell: int = 5, tube_counts: tuple[int, ...] = (10, 20, 30, 40), pr
     for (n, planner), d in sorted(rows.items()):
         table.append({"tubes": n, "planner": planner, "scenes": len(d["ok"]),
                       "success": round(sum(d["ok"]) / max(sum(d["total"]), 1), 5),
+                      "false_caps": int(sum(d["false"])),
                       "motion_s_mean": round(float(np.mean(d["motion"])), 2),
                       "views_mean": round(float(np.mean(d["views"])), 1),
                       "extraction_ms_per_tube_median": round(float(np.median(d["ms_per_tube"])), 2)})

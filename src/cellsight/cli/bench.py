@@ -103,10 +103,10 @@ def tuberack_extraction(
 
     s = run(1 if quick else n, progress=progress)
     write_json(s, out / "summary.json")
-    say("tubes planner  views  motion (s)  success   extraction ms/tube")
+    say("tubes planner  views  motion (s)  success  false caps  extraction ms/tube")
     for r in s["rows"]:
         say(f"{r['tubes']:5d} {r['planner']:8s} {r['views_mean']:5.1f} {r['motion_s_mean']:9.2f}  "
-            f"{r['success']:.4f}   {r['extraction_ms_per_tube_median']:.1f}")
+            f"{r['success']:.4f}  {r['false_caps']:10d}  {r['extraction_ms_per_tube_median']:.1f}")
     say(f"success (planned) {s['success']:.4f}; motion at 40 tubes: planned / raster = {s['motion_ratio_40']}")
 
 

@@ -171,6 +171,8 @@ def parts(
     resume: bool = typer.Option(False, "--resume", help="Reuse OUT/data and continue from OUT/checkpoint.pt."),
     workers: int = typer.Option(2, "--workers", min=1, help="Processes rendering the drives."),
     seed: int = typer.Option(0, "--seed"),
+    backbone: str = typer.Option("vit", "--backbone", help="vit (MaskNet's ViT + URD branches) | cnn (a strided conv "
+                                 "pyramid of the same widths: fewer FLOPs per step on a CPU)."),
 ) -> None:
     """MaskNet for the 12 HDD part classes on simulated drives (5 training brands; 2 brands and bent lids held
     out for `bench disassembly-parts`); defaults fit in about an hour on 2 cores."""
@@ -193,7 +195,8 @@ def parts(
     from cellsight.train.parts import train
 
     m = train(out, variant, drives, epochs, batch=batch, input_size=in_size, time_limit_min=time_limit,
-              resume=resume, seed=seed, workers=workers, render_size=rsize, progress=progress, log=say)
+              resume=resume, seed=seed, workers=workers, render_size=rsize, backbone=backbone, progress=progress,
+              log=say)
     last = m["history"][-1]
     say(f"wrote {out}/masknet.onnx ({variant}, {m['params'] / 1e6:.2f} M parameters, {m['onnx_bytes'] / 1e6:.1f} MB; "
         f"rendering {m['parts']['render_s']:.0f} s + training {m['train_s'] / 60:.1f} min): validation F1 "

@@ -51,12 +51,14 @@ def check_variant(variant: str) -> tuple[str, str]:
 
 
 def parts_config(variant: str, input_size: tuple[int, int] = DEFAULT_INPUT_SIZE,
-                 base: str | MaskNetConfig = "lite") -> MaskNetConfig:
+                 base: str | MaskNetConfig = "lite", backbone: str | None = None) -> MaskNetConfig:
     """MaskNet config of a parts variant: ``base`` (lite) with the 12 part classes, the variant's modalities and
-    ``input_size`` (W, H; multiples of 32)."""
+    ``input_size`` (W, H; multiples of 32); ``backbone`` (vit | cnn) replaces the base's."""
     _, modalities = check_variant(variant)
     cfg = get_config(base) if isinstance(base, str) else base
-    return cfg.with_(name=f"parts-{variant}", class_names=HDD_PARTS.names, modalities=modalities,
+    backbone = backbone or cfg.backbone
+    name = f"parts-{variant}" + ("-cnn" if backbone == "cnn" else "")
+    return cfg.with_(name=name, class_names=HDD_PARTS.names, modalities=modalities, backbone=backbone,
                      input_size=(int(input_size[0]), int(input_size[1])))
 
 
@@ -120,7 +122,7 @@ def train(out_dir: str | Path, variant: str = "rgb", drives: int = DEFAULT_DRIVE
           batch: int = 8, input_size: tuple[int, int] = DEFAULT_INPUT_SIZE,
           time_limit_min: float | None = DEFAULT_TIME_LIMIT_MIN, resume: bool = False, seed: int = 0,
           workers: int = 2, model_config: MaskNetConfig | None = None, render_size: tuple[int, int] | None = None,
-          progress: Callable | None = None, log: Callable = print) -> dict[str, Any]:
+          backbone: str | None = None, progress: Callable | None = None, log: Callable = print) -> dict[str, Any]:
     """Simulate ``drives`` training drives under ``out_dir/data``, train MaskNet on them (validation: the last
     10 % of the drives) and write ``masknet.onnx``, ``masknet.json``, ``metrics.json`` (with a ``parts`` entry: the
     split) and a parts MODEL_CARD.md into ``out_dir``. ``model_config`` replaces the lite base (tests use a tiny
@@ -132,7 +134,7 @@ def train(out_dir: str | Path, variant: str = "rgb", drives: int = DEFAULT_DRIVE
     view, _ = check_variant(variant)
     if drives < 2:
         raise UsageError(f"--drives must be at least 2 (one for validation), got {drives}")
-    cfg = parts_config(variant, input_size, model_config or "lite")
+    cfg = parts_config(variant, input_size, model_config or "lite", backbone)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
@@ -161,12 +163,15 @@ def write_parts_card(path: Path, m: dict[str, Any]) -> None:
               "median point, / 0.25 m)" if c["modalities"] == "rgbxyz" else f"`rgb` (1, 3, {h}, {w}) 0-255")
     cam = ("the monocular top camera (`top/`)" if p["view"] == "top"
            else "the 45-degree D405-like RGB-D camera (`rgbd/`)")
+    trunk = (f"ViT d = {c['dim']}, {c['depth']} layers, patch {c['patch']}" if c.get("backbone", "vit") == "vit"
+             else f"CNN backbone, widths {'/'.join(map(str, c['widths']))} at strides 4-32")
+    bb = " --backbone cnn" if c.get("backbone") == "cnn" else ""
     path.write_text(f"""# masknet.onnx — HDD part segmentation, `{p['variant']}` variant (MaskNet {c['name']})
 
 - **Task**: instance masks of the 12 hard-drive part classes ({', '.join(c['class_names'])}) in frames of {cam}.
   Inputs: {inputs}; any frame is resized to the input size. Decode with `cellsight.segment.masknet.infer`
   (`MaskNetSegmenter(folder).segment(frame)`); used by `cellsight disassembly analyze` (parts in the predicates).
-- **Architecture**: MaskNet {c['name']} (ViT d = {c['dim']}, {c['depth']} layers, patch {c['patch']}, modalities
+- **Architecture**: MaskNet {c['name']} ({trunk}, modalities
   {c['modalities']}, fusion {c['fusion']}, DAN {'on' if c['dan'] else 'off'}); {m['params'] / 1e6:.2f} M parameters;
   ONNX {m['onnx_bytes'] / 1e6:.1f} MB.
 - **Data**: {p['drives']} simulated drives of seed {p['train_seed']} ({m['train_frames']} training + {m['val_frames']}
@@ -175,7 +180,7 @@ def write_parts_card(path: Path, m: dict[str, Any]) -> None:
   removed part on top p = {p['misplaced_p']}. Held out for `cellsight bench disassembly-parts`: brands
   {', '.join(p['heldout_brands'])} and the damage setting `{p['heldout_damage']}` (bent lid).
   Augmentation: horizontal flip p = 0.5, colour jitter +-15 %, depth noise sigma 0.01 m (rgbxyz).
-- **Training**: `cellsight train parts --variant {p['variant']} --drives {p['drives']} --epochs {m['epochs']}`:
+- **Training**: `cellsight train parts --variant {p['variant']} --drives {p['drives']} --epochs {m['epochs']}{bb}`:
   SGD momentum {m['momentum']} (Nesterov), weight decay {m['weight_decay']}, lr {m['lr0']} -> {m['lrf']}, batch
   {m['batch']}, {m['epochs_run']} epochs run, seed {m['seed']}, torch {m['torch']}, CPU; rendering {p['render_s']} s +
   training {m['train_s'] / 60:.1f} min, {m['date']}.

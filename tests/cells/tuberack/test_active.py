@@ -26,6 +26,28 @@ def test_planned_scan_is_analysable_and_faster_than_raster(tmp_path):
     assert res["caps_found"] >= 0.95 * gt.sum()  # every tube's cap is read from some planned view
 
 
+def test_a_tube_hidden_from_the_global_view_is_found_in_a_local_view(tmp_path):
+    """Scene (4242, 13): taller neighbours hide the short tube in slot (2, 9) from the global camera (found by
+    searching 150 scenes). The global view leaves that slot empty but unobserved, a planned view checks it, and the
+    analysis finds the tube's cap there."""
+    from cellsight.cells.tuberack.pipeline import estimate_occupancy
+    from cellsight.core.frame import load_frame
+
+    rack = RackModel.standard()
+    s = simulated_scan(tmp_path / "s", 4242, 13, TubeRackConfig(tubes=(30, 40), types=(1, 4)))
+    gt = json.loads((tmp_path / "s" / "gt.json").read_text())
+    assert gt["occupancy"][2][9]
+    occ = estimate_occupancy(load_frame(tmp_path / "s" / "global"), rack)
+    assert not occ.occupancy[2, 9] and occ.unobserved[2, 9]
+    assert [2, 9] in [x for c in s["plan"]["checks"] for x in c]
+    res = analyze_scan(tmp_path / "s", rack, None)
+    slot = res["slots"][2 * rack.cols + 9]
+    assert slot["occupied"] and slot["found_in_local_view"] and res["occupancy"][2][9] == 1
+    err = np.linalg.norm(np.array(slot["cap_center_world_m"]) - np.array(gt["cap_center_world_m"][2][9]))
+    assert err < 0.002
+    assert np.array_equal(np.array(res["occupancy"], bool), np.array(gt["occupancy"], bool))
+
+
 def test_cli_needs_sim(tmp_path, capsys):
     assert main(["tuberack", "scan", "--out", str(tmp_path / "s")]) == 2
     assert "--sim" in capsys.readouterr().err

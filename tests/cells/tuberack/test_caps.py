@@ -54,8 +54,8 @@ def test_caps_match_ground_truth(scans):
             assert 0 <= x0 < x1 <= 640 and 0 <= y0 < y1 <= 480
             u, v = cap.center_px
             assert x0 - 5 <= u <= x1 + 5 and y0 - 5 <= v <= y1 + 5
-    # Measured 26/28 here (106/107 on another set): the misses are a near-black cap (no stereo depth at all) and
-    # a cap half hidden by a neighbour. A broken extractor finds far fewer.
+    # Measured 28/28 here (26/28 before the plateau closing for dark caps, whose stereo depth is sparse; 106/107 on
+    # another set). A broken extractor finds far fewer.
     assert found / total >= 0.9, (found, total)
     assert np.median(centre_err) < 1.0
     assert np.percentile(np.abs(diam_err), 90) < 1.5  # measured: -0.9 .. -0.4 mm
@@ -79,9 +79,68 @@ def test_a_neighbour_cap_is_not_taken_for_an_empty_slot(scans):
     pytest.skip("no empty neighbour in this scan")
 
 
+def test_checked_slots_get_a_cap_only_where_a_tube_stands(scans):
+    """A local view also checks the neighbours of its slot (as if the global view had not seen into them): empty
+    ones get no cap, occupied ones get their own cap, and the view's own slot keeps its cap."""
+    rack = RackModel.standard()
+    false = hits = asked = own = 0
+    for scan in scans:
+        gt = json.loads((scan / "gt.json").read_text())
+        occ = np.array(gt["occupancy"], bool)
+        T_wr = _pose(scan, rack)
+        for view in sorted((scan / "local").iterdir()):
+            r, c = map(int, view.name[1:].split("_c"))
+            nbs = [(r + dr, c + dc) for dr, dc in ((0, 1), (0, -1), (1, 0), (-1, 0))
+                   if 0 <= r + dr < 5 and 0 <= c + dc < 10]
+            caps = {(k.row, k.col): k for k in extract_caps(load_frame(view), rack, T_wr, [(r, c)], check=nbs)}
+            own += (r, c) in caps
+            for nb in nbs:
+                if not occ[nb]:
+                    false += nb in caps
+                    continue
+                asked += 1
+                if nb in caps:
+                    truth = np.array(gt["cap_center_world_m"][nb[0]][nb[1]])
+                    hits += 1000 * np.linalg.norm(caps[nb].center_world_m - truth) < 2.0
+    assert false == 0
+    # measured: 22 / 22 neighbours, 28 / 28 own caps; a neighbour at the image edge can be cut off
+    assert asked and hits >= 0.8 * asked, (hits, asked)
+    assert own >= 26
+
+
 def test_frames_without_depth_or_pose_are_rejected(scans):
     f = load_frame(scans[0] / "global")
     with pytest.raises(InputError):
         extract_caps(RGBDFrame(f.intrinsics, f.rgb), RackModel.standard(), np.eye(4))
     with pytest.raises(InputError):
         extract_caps(RGBDFrame(f.intrinsics, f.rgb, f.depth_m), RackModel.standard(), np.eye(4))
+
+
+def _disk_scene(occluder_dx_px: float):
+    """A cap disk (radius 7 mm = 23.3 px at 0.3 mm per pixel) 20 mm above the floor, and a taller disk (an occluding
+    neighbour's cap) ``occluder_dx_px`` to its right; returns depth, the cap's visible pixels and their points."""
+    H, W, mm = 120, 160, 0.3
+    yy, xx = np.mgrid[0:H, 0:W]
+    cx, cy = 70.0, 60.0
+    r = 7.0 / mm
+    depth = np.full((H, W), 0.15, np.float32)
+    cap = np.hypot(xx - cx, yy - cy) <= r
+    occ = np.hypot(xx - cx - occluder_dx_px, yy - cy) <= r
+    depth[cap] = 0.13
+    depth[occ] = 0.11
+    vis = cap & ~occ
+    ys, xs = np.nonzero(vis)
+    Q = np.stack([xs * mm / 1000, ys * mm / 1000, np.full(len(xs), 0.02)], 1)
+    return depth, ys, xs, Q, np.array([cx, cy]) * mm / 1000
+
+
+def test_rim_circle_ignores_the_edge_of_an_occluding_neighbour():
+    from cellsight.cells.tuberack.caps import rim_circle
+
+    depth, ys, xs, Q, centre = _disk_scene(occluder_dx_px=30)  # hides the right ~30 % of the cap
+    circle = rim_circle(depth, ys, xs, Q)
+    assert circle is not None
+    assert np.hypot(*(circle[:2] - centre)) < 0.0002 and abs(circle[2] - 0.007) < 0.0003
+    assert np.hypot(*(Q[:, :2].mean(0) - centre)) > 0.001  # the centroid is pulled > 1 mm away
+    depth, ys, xs, Q, _ = _disk_scene(occluder_dx_px=18)  # more than half hidden: too little rim to trust
+    assert rim_circle(depth, ys, xs, Q) is None

@@ -44,6 +44,26 @@ def test_plan_covers_every_occupied_slot_within_the_radius(n):
         assert plan.motion_s <= 0.5 * base.motion_s  # the target
 
 
+def test_unobserved_slots_are_checked_by_views_planned_anyway():
+    rack = RackModel.standard()
+    rng = np.random.default_rng(3)
+    occ = np.zeros(50, bool)
+    occ[rng.choice(50, 25, replace=False)] = True
+    occ = occ.reshape(5, 10)
+    unobserved = ~occ & (rng.random((5, 10)) < 0.5)
+    plain = plan_views(rack, occ, start_xy=np.zeros(2))
+    plan = plan_views(rack, occ, start_xy=np.zeros(2), unobserved=unobserved)
+    assert sorted(s for c in plan.covers for s in c) == sorted(s for c in plain.covers for s in c)
+    checked = [s for c in plan.checks for s in c]
+    assert checked and len(checked) == len(set(checked))
+    assert all(unobserved[s] for s in checked)
+    for centre, slots in zip(plan.centers_rack, plan.checks):
+        for r, c in slots:
+            assert np.linalg.norm(rack.slot_xy(r, c) - centre) <= 0.032 + 1e-9
+    assert len(plan.centers_rack) <= len(plain.centers_rack) + 1  # checks never need views of their own
+    assert plain.checks == [[] for _ in plain.covers]
+
+
 def test_empty_rack_needs_no_views():
     plan = plan_views(RackModel.standard(), np.zeros((5, 10), bool))
     assert len(plan.centers_rack) == 0 and plan.motion_s == 0

@@ -45,15 +45,19 @@ def simulated_scan(out_dir: str | Path, seed: int, index: int = 0, config: TubeR
     if occ.status == "ok" and occ.pose is not None:
         T_world_rack = gview.T_world_camera @ occ.pose.T_camera_rack
         start = (invert(T_world_rack) @ np.append(gview.T_world_camera[:3, 3], 1.0))[:2]
-        make = plan_views if planner == "planned" else raster_plan
-        plan = make(rack, occ.occupancy, model=model, start_xy=start)
+        if planner == "planned":
+            plan = plan_views(rack, occ.occupancy, model=model, start_xy=start, unobserved=occ.unobserved)
+        else:
+            plan = raster_plan(rack, occ.occupancy, model=model, start_xy=start)
         arm = SimArm(model, position=np.append(start, 0.0))
-        for k, (xy, covers) in enumerate(zip(plan.centers_rack, plan.covers)):
+        checks = plan.checks or [[] for _ in plan.covers]
+        for k, (xy, covers, chk) in enumerate(zip(plan.centers_rack, plan.covers, checks)):
             view = trs.view_at(xy, f"local/v{k:02d}", k, T_world_rack)
             arm.move_to(np.append(xy, 0.0))
             cap = capture(renderer, view, sensor, trs.config.render, rng)
             vgt = trs.view_ground_truth(view, cap.instance_ids)
-            write_capture(cap, out / view.name, {"covers": [list(s) for s in covers], **vgt})
+            write_capture(cap, out / view.name, {"covers": [list(s) for s in covers], "checks": [list(s) for s in chk],
+                                                  **vgt})
             gt["views"][view.name] = vgt
         summary.update(views=len(plan.centers_rack), motion_s=round(arm.elapsed_s, 3), plan=plan.to_json())
     rack.to_yaml(out / "rack.yaml")

@@ -62,29 +62,33 @@ def _ranked_views(slots: list[tuple[int, int]], views: list[tuple[str, RGBDFrame
 
 
 def measure_caps(g: RGBDFrame, views: list[tuple[str, RGBDFrame]], rack: RackModel, T_world_rack: np.ndarray,
-                 slots: list[tuple[int, int]], config: AnalyzeConfig = AnalyzeConfig()
-                 ) -> dict[tuple[int, int], tuple[Cap, np.ndarray]]:
+                 slots: list[tuple[int, int]], config: AnalyzeConfig = AnalyzeConfig(),
+                 check: list[tuple[int, int]] = ()) -> dict[tuple[int, int], tuple[Cap, np.ndarray]]:
     """Cap and feature vector of each slot. A slot is measured in each of its ``config.views_per_slot`` best local
     views and the least occluded, least clipped extraction is kept: a taller neighbour can hide part of a cap in
     one view and not in the next. Slots no local view sees are measured in the global view. Colours are corrected
     per view by the rack plate (``features.view_gains``). A view where the cap is clipped (a bright yellow under a
-    strong lamp has lost its hue) counts for less: the score is the cap's points x (1 - 0.9 x clipped fraction)."""
+    strong lamp has lost its hue) counts for less: the score is the cap's points x (1 - 0.9 x clipped fraction).
+    ``check``: empty slots the global view could not see into; a local view that finds a cap there adds it (see
+    ``extract_caps``)."""
     ranked = _ranked_views(slots, views, rack, T_world_rack, config.views_per_slot) if views else {}
+    ranked_check = _ranked_views(list(check), views, rack, T_world_rack, config.views_per_slot) if views else {}
     frames = dict(views)
-    jobs: dict[str, list[tuple[int, int]]] = {}
-    for slot, names in ranked.items():
-        for name in names:
-            jobs.setdefault(name, []).append(slot)
+    jobs: dict[str, tuple[list[tuple[int, int]], list[tuple[int, int]]]] = {}
+    for i, rk in enumerate((ranked, ranked_check)):
+        for slot, names in rk.items():
+            for name in names:
+                jobs.setdefault(name, ([], []))[i].append(slot)
     remaining = [s for s in slots if s not in ranked]
     if remaining:  # no local view for these slots: measure them in the global view
         g_posed = g if g.T_world_camera is not None else RGBDFrame(g.intrinsics, g.rgb, g.depth_m, np.eye(4))
         frames["<global>"] = g_posed
-        jobs["<global>"] = remaining
+        jobs["<global>"] = (remaining, [])
     gains = view_gains({name: plate_colour(frames[name], rack, T_world_rack) for name in jobs})
     best: dict[tuple[int, int], tuple[float, Cap, str]] = {}
-    for name, sl in jobs.items():
+    for name, (sl, chk) in jobs.items():
         rgb = frames[name].rgb
-        for cap in extract_caps(frames[name], rack, T_world_rack, sl, config.caps):
+        for cap in extract_caps(frames[name], rack, T_world_rack, sl, config.caps, check=chk, occupied=slots):
             key = (cap.row, cap.col)
             score = cap.n_points * (1.0 - 0.9 * clipped_fraction(rgb, cap.mask)) if rgb is not None else cap.n_points
             if key not in best or score > best[key][0]:
@@ -112,9 +116,16 @@ def analyze_scan(path: str | os.PathLike[str], rack: RackModel, library: TypeLib
     T_world_cam = g.T_world_camera if g.T_world_camera is not None else np.eye(4)
     T_world_rack = T_world_cam @ occ.pose.T_camera_rack
     slots = [(s.row, s.col) for s in occ.slots if s.occupied]
+    check = [] if occ.unobserved is None or not views else [(int(r), int(c))
+                                                           for r, c in zip(*np.nonzero(occ.unobserved))]
     t1 = time.perf_counter()
-    caps = measure_caps(g, views, rack, T_world_rack, slots, config)
+    caps = measure_caps(g, views, rack, T_world_rack, slots, config, check)
     t2 = time.perf_counter()
+    for r, c in check:  # a local view found a tube the global view could not see
+        if (r, c) in caps:
+            s = result["slots"][r * rack.cols + c]
+            s.update(occupied=True, confidence=0.9, found_in_local_view=True)
+            result["occupancy"][r][c] = 1
     keys = sorted(caps)
     F = np.array([caps[k][1] for k in keys], np.float32).reshape(len(keys), -1)
     ids: dict[tuple[int, int], int | None] = {k: None for k in keys}

@@ -14,6 +14,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
+import cv2
 import numpy as np
 
 from cellsight.cells.tuberack.occupancy import OccupancyConfig, assign_caps, cap_candidates
@@ -30,6 +31,13 @@ class CapConfig:
     search_radius_m: float = 0.013  # largest cap radius (9.2 mm) + lean of the top surface + margin
     radial_percentile: float = 97.0
     highest_band_m: float = 0.0012  # the highest surface: within this of its 90th-percentile level (noise ~0.3 mm)
+    check_cost_m: float = 0.01  # extra assignment cost of a slot only checked (see ``extract_caps``)
+    rim_window_px: int = 6  # a rim pixel with a nearer surface (an occluder) within this many pixels is not rim
+    rim_occluder_m: float = 0.003  # ... nearer to the camera by at least this
+    rim_min_points: int = 20
+    rim_max_gap_deg: float = 180.0  # the rim seen must leave no angular gap wider than this around the centre
+    rim_radius_m: tuple[float, float] = (0.0055, 0.0105)  # plausible cap radii
+    rim_max_rms_m: float = 0.0006
     occupancy: OccupancyConfig = field(default_factory=OccupancyConfig)
 
 
@@ -60,8 +68,15 @@ class Cap:
 
 
 def extract_caps(frame: RGBDFrame, rack: RackModel, T_world_rack: np.ndarray,
-                 slots: list[tuple[int, int]] | None = None, config: CapConfig = CapConfig()) -> list[Cap]:
-    """Caps of ``slots`` (default: every slot) seen in ``frame`` (needs depth and T_world_camera)."""
+                 slots: list[tuple[int, int]] | None = None, config: CapConfig = CapConfig(),
+                 check: list[tuple[int, int]] = (), occupied: list[tuple[int, int]] = ()) -> list[Cap]:
+    """Caps of ``slots`` (default: every slot) seen in ``frame`` (needs depth and T_world_camera).
+
+    ``check``: further slots whose occupancy the global view could not decide (``OccupancyResult.unobserved``).
+    They take part in the assignment at ``config.check_cost_m`` extra cost, so a cap goes to one of them only when
+    no occupied slot can take it (a neighbour's leaning cap stays with its neighbour); a cap is returned for each
+    one that gets a cap. ``occupied``: other slots known to be occupied (measured in other views): they compete
+    for caps in the assignment but are not returned."""
     if frame.depth_m is None or frame.T_world_camera is None:
         raise InputError("cap extraction needs a frame with depth and T_world_camera")
     xyz = frame.xyz()
@@ -70,15 +85,27 @@ def extract_caps(frame: RGBDFrame, rack: RackModel, T_world_rack: np.ndarray,
     T_rack_cam = invert(np.asarray(T_world_rack, float)) @ frame.T_world_camera
     P = transform_points(T_rack_cam, xyz[valid])
     cfg = config.occupancy
+    wanted = None
+    if slots is not None:
+        slots = [tuple(s) for s in slots]
+        check = [tuple(s) for s in check if tuple(s) not in slots]
+        wanted = set(slots) | set(check)
     if slots is not None:  # only the neighbourhood of the requested slots matters (and it is ~10x fewer points)
-        S = np.array([rack.slot_xy(r, c) for r, c in slots]).reshape(-1, 2)
+        S = np.array([rack.slot_xy(r, c) for r, c in sorted(wanted)]).reshape(-1, 2)
         near = np.zeros(len(P), bool)
         for s_xy in S:
             near |= np.hypot(P[:, 0] - s_xy[0], P[:, 1] - s_xy[1]) < 0.025
         P, vy, vx = P[near], vy[near], vx[near]
     caps = cap_candidates(P, rack, cfg)
-    idx = None if slots is None else [r * rack.cols + c for r, c in slots]
-    assigned = assign_caps(caps, rack, cfg, idx)
+    idx = extra = None
+    if slots is not None:
+        rivals = [tuple(s) for s in occupied if tuple(s) not in wanted]
+        cand = slots + check + rivals
+        idx = [r * rack.cols + c for r, c in cand]
+        extra = np.array([config.check_cost_m if s in check else 0.0 for s in cand])
+    assigned = assign_caps(caps, rack, cfg, idx, extra)
+    if wanted is not None:
+        assigned = {j: v for j, v in assigned.items() if divmod(j, rack.cols) in wanted}
     T_cam_rack = invert(T_rack_cam)
     top = rack.top_height_mm / 1000
     out = []
@@ -103,9 +130,17 @@ def extract_caps(frame: RGBDFrame, rack: RackModel, T_world_rack: np.ndarray,
         highest = Q[h > level - config.highest_band_m]
         p_rack = highest.mean(axis=0)
         p_rack[2] = float(np.percentile(highest[:, 2], 90))
-        # Diameter: radial extent of the top surface around that centre.
-        radial = np.hypot(Q[:, 0] - p_rack[0], Q[:, 1] - p_rack[1])
-        radius = float(np.percentile(radial, config.radial_percentile))
+        # A taller neighbour can hide part of the cap: then the centroid is pulled away from it, and the circle
+        # through the cap's own (unoccluded) rim is the better centre.
+        rim = rim_circle(frame.depth_m, vy[sel], vx[sel], Q, config)
+        if rim is not None:
+            p_rack[:2] = rim[:2]
+        # Diameter: radial extent of the top surface around that centre, the median over 10-degree sectors of each
+        # sector's extent, so the edge of a same-height neighbour cut into the search disk (a few sectors) does not
+        # widen the cap.
+        dx, dy = Q[:, 0] - p_rack[0], Q[:, 1] - p_rack[1]
+        radial = np.hypot(dx, dy)
+        radius = sector_radius(radial, np.arctan2(dy, dx), config.radial_percentile)
         keep = radial <= radius + 0.001
         Q = Q[keep]
         p_cam = transform_points(T_cam_rack, p_rack[None])[0]
@@ -119,3 +154,71 @@ def extract_caps(frame: RGBDFrame, rack: RackModel, T_world_rack: np.ndarray,
         out.append(Cap(r, c, uv[0], p_cam, transform_points(np.asarray(T_world_rack, float), p_rack[None])[0],
                        2000 * radius, 1000 * (p_rack[2] - top), tilt, mask, box, int(len(Q)), relief))
     return out
+
+
+def sector_radius(radial: np.ndarray, angle: np.ndarray, percentile: float = 97.0, sectors: int = 36) -> float:
+    """Median over angular sectors (with points) of the sector's ``percentile`` radial distance."""
+    k = np.minimum(((angle + np.pi) / (2 * np.pi) * sectors).astype(np.int64), sectors - 1)
+    order = np.argsort(k, kind="stable")
+    bounds = np.searchsorted(k[order], np.arange(sectors + 1))
+    ext = [np.percentile(radial[order[a:b]], percentile) for a, b in zip(bounds[:-1], bounds[1:]) if b - a >= 3]
+    return float(np.median(ext)) if ext else float(np.percentile(radial, percentile))
+
+
+def rim_circle(depth: np.ndarray, ys: np.ndarray, xs: np.ndarray, Q: np.ndarray, config: CapConfig = CapConfig()
+               ) -> np.ndarray | None:
+    """The circle (x, y, r in the rack frame) through the unoccluded rim of a cap's top surface, or None.
+
+    ``ys``, ``xs``: the image pixels of the top-surface points ``Q`` (rack frame). The surface's outer contour in
+    the image (holes closed) is its rim, except where a nearer surface lies within ``rim_window_px`` (a taller
+    neighbour hides the cap there: that edge is the occluder's, not the cap's). A least-squares circle (Kasa fit,
+    refitted once without points more than 1 mm off) through the rim points' rack-frame x, y is returned when
+    enough rim is seen around it (no gap wider than ``rim_max_gap_deg``), its radius is a cap's and it fits well."""
+    if len(ys) < config.rim_min_points:
+        return None
+    w = config.rim_window_px
+    H, W = depth.shape
+    y0, y1 = max(int(ys.min()) - w - 2, 0), min(int(ys.max()) + w + 3, H)
+    x0, x1 = max(int(xs.min()) - w - 2, 0), min(int(xs.max()) + w + 3, W)
+    m = np.zeros((y1 - y0, x1 - x0), np.uint8)
+    m[ys - y0, xs - x0] = 1
+    index = np.full(m.shape, -1, np.int64)
+    index[ys - y0, xs - x0] = np.arange(len(ys))
+    closed = cv2.morphologyEx(m, cv2.MORPH_CLOSE, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (5, 5)))
+    contours, _ = cv2.findContours(closed, cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    if not contours:
+        return None
+    cont = max(contours, key=len)[:, 0, :]  # (N, 2) x, y in the crop
+    d = depth[y0:y1, x0:x1].astype(np.float32)
+    outside = np.where((closed == 0) & np.isfinite(d) & (d > 0), d, np.float32(np.inf))
+    k = cv2.getStructuringElement(cv2.MORPH_RECT, (2 * w + 1, 2 * w + 1))
+    nearest = cv2.erode(outside, k)  # the nearest outside surface within the window
+    cx, cy = cont[:, 0], cont[:, 1]
+    j = index[cy, cx]
+    gx, gy = cx + x0, cy + y0
+    ok = (j >= 0) & (gx >= w) & (gx < W - w) & (gy >= w) & (gy < H - w)
+    ok[ok] &= nearest[cy[ok], cx[ok]] >= d[cy[ok], cx[ok]] - config.rim_occluder_m
+    pts = Q[j[ok], :2]
+    if len(pts) < config.rim_min_points:
+        return None
+    circle = None
+    for _ in range(2):
+        A = np.column_stack([pts, np.ones(len(pts))])
+        sol, *_ = np.linalg.lstsq(A, (pts ** 2).sum(1), rcond=None)
+        c = sol[:2] / 2
+        r2 = sol[2] + c @ c
+        if r2 <= 0:
+            return None
+        circle = np.array([c[0], c[1], math.sqrt(r2)])
+        res = np.hypot(*(pts - c).T) - circle[2]
+        inl = np.abs(res) < 0.001
+        if inl.all() or inl.sum() < config.rim_min_points:
+            break
+        pts = pts[inl]
+    res = np.hypot(*(pts - circle[:2]).T) - circle[2]
+    ang = np.sort(np.degrees(np.arctan2(pts[:, 1] - circle[1], pts[:, 0] - circle[0])))
+    gap = float(np.max(np.diff(np.concatenate([ang, ang[:1] + 360.0]))))
+    lo, hi = config.rim_radius_m
+    if gap > config.rim_max_gap_deg or not lo <= circle[2] <= hi or float(np.sqrt(np.mean(res ** 2))) > config.rim_max_rms_m:
+        return None
+    return circle

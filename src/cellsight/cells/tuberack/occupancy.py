@@ -34,6 +34,7 @@ class OccupancyConfig:
     rim_band_mm: float = 3.0  # ignore this band along the rack's outer edge (its rim stands above the plate)
     cap_plateau_m: float = 0.0025  # cap-top pixels lie within this of the local maximum
     plateau_radius_mm: float = 4.0
+    fill_holes_mm: float = 1.0  # closing radius of the plateau mask (sparse depth on dark caps)
     min_cap_area_mm2: float = 12.0  # smallest visible cap-top patch kept as a cap
     split_distance_mm: float = 12.0  # touching caps: distance-transform peaks at least this far apart
     split_min_radius_mm: float = 3.0  # a peak must be this deep inside the plateau (caps are >= 14 mm wide)
@@ -43,8 +44,9 @@ class OccupancyConfig:
     assign_margin_mm: float = 1.5
     cap_margin_m: float = 0.0015  # a cap's points lie within its plateau's equivalent radius plus this
     cap_skirt_m: float = 0.02  # ... and at most this far below its top (cap height + perspective on its side)
-    well_evidence_mm2: float = 20.0  # tube surface seen inside the well when the cap itself is hidden
+    well_evidence_mm2: float = 4.0  # tube surface seen inside the well when the cap itself is hidden
     empty_well_mm2: float = 40.0  # floor of an empty well seen at least this much -> confidently empty
+    unobserved_floor_mm2: float = 10.0  # an empty slot whose floor was seen less than this is unobserved
     localize: LocalizeConfig = field(default_factory=LocalizeConfig)
 
 
@@ -80,6 +82,12 @@ class OccupancyResult:
     method: str = "geometric"
     message: str = ""
     timing_ms: dict[str, float] = field(default_factory=dict)
+    #: (rows, cols) surface seen above the plate that no cap explains / floor seen in the well, mm^2 (geometric)
+    tube_evidence_mm2: np.ndarray | None = None
+    floor_evidence_mm2: np.ndarray | None = None
+    #: (rows, cols) empty slots whose well floor this view hardly saw (taller neighbours hide it): a short tube
+    #: there can be hidden too, so the active loop looks at them from above (geometric method only)
+    unobserved: np.ndarray | None = None
 
     def to_json(self) -> dict[str, Any]:
         return {
@@ -180,7 +188,10 @@ def occupancy_geometric(frame: RGBDFrame, rack: RackModel, config: OccupancyConf
             slots.append(SlotResult(r, c, False, float(min(0.99, 0.5 + 0.5 * min(seen, 1.0)))))
     t2 = time.perf_counter()
     return OccupancyResult("ok", rack.rows, rack.cols, occ.reshape(rack.shape), slots, pose,
-                           timing_ms={"localize": 1000 * (t1 - t0), "occupancy": 1000 * (t2 - t1)})
+                           timing_ms={"localize": 1000 * (t1 - t0), "occupancy": 1000 * (t2 - t1)},
+                           tube_evidence_mm2=tube_ev.reshape(rack.shape),
+                           floor_evidence_mm2=floor_ev.reshape(rack.shape),
+                           unobserved=(~occ & (floor_ev < config.unobserved_floor_mm2)).reshape(rack.shape))
 
 
 def _split_plateaus(plateau: np.ndarray, hmap: np.ndarray, config: OccupancyConfig
@@ -257,7 +268,11 @@ def cap_candidates(P: np.ndarray, rack: RackModel, config: OccupancyConfig, abov
     disk = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * rpx + 1, 2 * rpx + 1))
     hmax = cv2.dilate(hmap, disk)
     plateau = ((hmap > 0) & (hmap >= hmax - config.cap_plateau_m)).astype(np.uint8)
-    plateau = cv2.morphologyEx(plateau, cv2.MORPH_CLOSE, np.ones((3, 3), np.uint8))
+    # Close holes up to ~2 x fill_holes_mm: a near-black cap returns depth at only ~15-40 % of its pixels, and
+    # without closing its plateau is a scatter of cells that cannot be split from a touching neighbour's cap.
+    rf = max(1, round(config.fill_holes_mm / config.grid_mm))
+    fill = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * rf + 1, 2 * rf + 1))
+    plateau = cv2.morphologyEx(plateau, cv2.MORPH_CLOSE, fill)
     caps = [((cx * res_m - sx), (cy * res_m - sy), hz, area) for cx, cy, hz, area in
             _split_plateaus(plateau, hmap, config)]
     return _drop_lower_parts(caps, config)
@@ -278,9 +293,12 @@ def _drop_lower_parts(caps: list[tuple[float, float, float, float]], config: Occ
 
 
 def assign_caps(caps: list[tuple[float, float, float, float]], rack: RackModel, config: OccupancyConfig,
-                slots: list[int] | None = None) -> dict[int, tuple[float, float, float, float]]:
+                slots: list[int] | None = None, extra_cost_m: np.ndarray | None = None
+                ) -> dict[int, tuple[float, float, float, float]]:
     """Optimal cap -> slot assignment (Hungarian) over the feasible pairs only: within the tilt reach of the slot
-    axis at the cap's height. ``slots`` restricts the candidates (row-major indices). Returns {slot index: cap}."""
+    axis at the cap's height. ``slots`` restricts the candidates (row-major indices). ``extra_cost_m`` (one per
+    candidate slot) is added to the distance: a slot whose occupancy is only suspected takes a cap only when no
+    slot known to be occupied can. Returns {slot index: cap}."""
     if not caps:
         return {}
     all_xy = rack.slot_xy(*np.meshgrid(np.arange(rack.rows), np.arange(rack.cols), indexing="ij")).reshape(-1, 2)
@@ -290,5 +308,6 @@ def assign_caps(caps: list[tuple[float, float, float, float]], rack: RackModel, 
     floor = rack.base_height_mm / 1000
     reach = np.array([max_cap_offset_m(rack, h - floor, config.min_tube_diameter_mm) for h in C[:, 2]])
     feasible = d <= reach[:, None] + config.assign_margin_mm / 1000
-    ri, ci = linear_sum_assignment(np.where(feasible, d, 1e3))
+    cost = d if extra_cost_m is None else d + np.asarray(extra_cost_m, float)[None]
+    ri, ci = linear_sum_assignment(np.where(feasible, cost, 1e3))
     return {int(idx[j]): tuple(C[i]) for i, j in zip(ri, ci) if feasible[i, j]}

@@ -9,7 +9,7 @@ The baseline is the paper's: one view above every occupied slot, in raster order
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -23,11 +23,13 @@ class ViewPlan:
     covers: list[list[tuple[int, int]]]  # slots each view is responsible for
     motion_s: float
     order: str
+    checks: list[list[tuple[int, int]]] = field(default_factory=list)  # unobserved slots each view looks at too
 
     def to_json(self) -> dict:
         return {"order": self.order, "views": len(self.centers_rack), "motion_s": round(self.motion_s, 3),
                 "centers_rack_m": np.round(self.centers_rack, 5).tolist(),
-                "covers": [[list(s) for s in c] for c in self.covers]}
+                "covers": [[list(s) for s in c] for c in self.covers],
+                "checks": [[list(s) for s in c] for c in self.checks]}
 
 
 def raster_plan(rack: RackModel, occupancy: np.ndarray, model: MotionModel = MotionModel(),
@@ -39,33 +41,52 @@ def raster_plan(rack: RackModel, occupancy: np.ndarray, model: MotionModel = Mot
 
 
 def plan_views(rack: RackModel, occupancy: np.ndarray, cover_radius_m: float = 0.022,
-               model: MotionModel = MotionModel(), start_xy: np.ndarray | None = None) -> ViewPlan:
-    """Few views that together cover every occupied slot, in a short visiting order."""
+               model: MotionModel = MotionModel(), start_xy: np.ndarray | None = None,
+               unobserved: np.ndarray | None = None, check_weight: float = 0.5, check_radius_m: float = 0.032
+               ) -> ViewPlan:
+    """Few views that together cover every occupied slot, in a short visiting order.
+
+    ``unobserved`` (rows, cols) bool: empty slots the global view could not see into (a short tube can hide there
+    behind taller neighbours). They never add a view of their own, but each counts ``check_weight`` of an occupied
+    slot when a view is chosen, so the views lean toward them. A view checks the ones within ``check_radius_m`` of
+    its centre (its ``checks``): finding whether a cap is there at all needs less than measuring it, so the radius
+    is wider than the cover radius (a pitch and a half: the next slot but one is still well inside the image)."""
     slots = [(int(r), int(c)) for r, c in zip(*np.nonzero(occupancy))]
     if not slots:
         return ViewPlan(np.zeros((0, 2)), [], 0.0, "planned")
-    S = np.array([rack.slot_xy(r, c) for r, c in slots])
+    extra = [] if unobserved is None else [(int(r), int(c)) for r, c in zip(*np.nonzero(unobserved))
+                                           if not occupancy[r, c]]
+    S = np.array([rack.slot_xy(r, c) for r, c in slots + extra])
+    n = len(slots)
     px, py = (p / 1000 for p in rack.pitch_mm)
-    xs = np.arange(S[:, 0].min() - px / 2, S[:, 0].max() + px / 2 + 1e-9, px / 2)
-    ys = np.arange(S[:, 1].min() - py / 2, S[:, 1].max() + py / 2 + 1e-9, py / 2)
+    xs = np.arange(S[:n, 0].min() - px / 2, S[:n, 0].max() + px / 2 + 1e-9, px / 2)
+    ys = np.arange(S[:n, 1].min() - py / 2, S[:n, 1].max() + py / 2 + 1e-9, py / 2)
     C = np.array([(x, y) for x in xs for y in ys])
-    cover = np.linalg.norm(C[:, None, :] - S[None, :, :], axis=2) <= cover_radius_m
+    dist = np.linalg.norm(C[:, None, :] - S[None, :, :], axis=2)
+    cover = np.concatenate([dist[:, :n] <= cover_radius_m, dist[:, n:] <= check_radius_m], axis=1)
     todo = np.ones(len(S), bool)
-    chosen, covers = [], []
-    while todo.any():
-        gain = (cover & todo).sum(axis=1)
+    weight = np.where(np.arange(len(S)) < n, 1.0, check_weight)
+    chosen, covers, checks = [], [], []
+    while todo[:n].any():
+        gain = (cover & todo) @ weight
+        gain[~(cover[:, :n] & todo[:n]).any(axis=1)] = 0.0  # a view must cover an occupied slot still to do
         best = int(np.argmax(gain))  # ties: the first candidate, deterministic
         sel = cover[best] & todo
-        # Re-centre the view on what it covers (keeps caps near the optical axis).
+        sel[n:] = False
+        # Re-centre the view on the occupied slots it covers (keeps caps near the optical axis); it checks the
+        # unobserved slots still within the check radius of that centre.
         centre = S[sel].mean(axis=0)
+        sel[n:] = todo[n:] & (np.linalg.norm(S[n:] - centre, axis=1) <= check_radius_m)
         chosen.append(centre)
-        covers.append([slots[i] for i in np.flatnonzero(sel)])
+        covers.append([slots[i] for i in np.flatnonzero(sel[:n])])
+        checks.append([extra[i] for i in np.flatnonzero(sel[n:])])
         todo &= ~sel
     centers = np.array(chosen)
     order = _tour(centers, start_xy)
     centers = centers[order]
     covers = [covers[i] for i in order]
-    return ViewPlan(centers, covers, _time(centers, model, start_xy), "planned")
+    checks = [checks[i] for i in order]
+    return ViewPlan(centers, covers, _time(centers, model, start_xy), "planned", checks)
 
 
 def _time(centers: np.ndarray, model: MotionModel, start_xy: np.ndarray | None) -> float:
