@@ -166,6 +166,8 @@ def write_parts_card(path: Path, m: dict[str, Any]) -> None:
     trunk = (f"ViT d = {c['dim']}, {c['depth']} layers, patch {c['patch']}" if c.get("backbone", "vit") == "vit"
              else f"CNN backbone, widths {'/'.join(map(str, c['widths']))} at strides 4-32")
     bb = " --backbone cnn" if c.get("backbone") == "cnn" else ""
+    if m.get("time_limit_min") is not None:
+        bb += f" --time-limit {m['time_limit_min']:g}"
     path.write_text(f"""# masknet.onnx — HDD part segmentation, `{p['variant']}` variant (MaskNet {c['name']})
 
 - **Task**: instance masks of the 12 hard-drive part classes ({', '.join(c['class_names'])}) in frames of {cam}.

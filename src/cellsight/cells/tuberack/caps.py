@@ -219,6 +219,7 @@ def rim_circle(depth: np.ndarray, ys: np.ndarray, xs: np.ndarray, Q: np.ndarray,
     ang = np.sort(np.degrees(np.arctan2(pts[:, 1] - circle[1], pts[:, 0] - circle[0])))
     gap = float(np.max(np.diff(np.concatenate([ang, ang[:1] + 360.0]))))
     lo, hi = config.rim_radius_m
-    if gap > config.rim_max_gap_deg or not lo <= circle[2] <= hi or float(np.sqrt(np.mean(res ** 2))) > config.rim_max_rms_m:
+    rms = float(np.sqrt(np.mean(res ** 2)))
+    if gap > config.rim_max_gap_deg or not lo <= circle[2] <= hi or rms > config.rim_max_rms_m:
         return None
     return circle
