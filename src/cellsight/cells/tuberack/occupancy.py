@@ -44,7 +44,7 @@ class OccupancyConfig:
     assign_margin_mm: float = 1.5
     cap_margin_m: float = 0.0015  # a cap's points lie within its plateau's equivalent radius plus this
     cap_skirt_m: float = 0.02  # ... and at most this far below its top (cap height + perspective on its side)
-    well_evidence_mm2: float = 4.0  # tube surface seen inside the well when the cap itself is hidden
+    well_evidence_mm2: float = 6.0  # tube surface seen inside the well when the cap itself is hidden
     empty_well_mm2: float = 40.0  # floor of an empty well seen at least this much -> confidently empty
     unobserved_floor_mm2: float = 10.0  # an empty slot whose floor was seen less than this is unobserved
     localize: LocalizeConfig = field(default_factory=LocalizeConfig)
