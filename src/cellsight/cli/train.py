@@ -158,21 +158,21 @@ def parts(
     variant: str = typer.Option("rgb", "--variant", help="rgb (top camera, RGB only) | rgbxyz (45-degree RGB-D)."),
     out: Path = typer.Option(None, "--out", help="Folder for masknet.onnx, the card and data/ "
                              "(default models_out/parts_VARIANT)."),
-    drives: int = typer.Option(600, "--drives", min=2, help="Simulated training drives (one frame each)."),
-    epochs: int = typer.Option(16, "--epochs", min=1),
+    drives: int = typer.Option(1000, "--drives", min=2, help="Simulated training drives (one frame each)."),
+    epochs: int = typer.Option(28, "--epochs", min=1),
     batch: int = typer.Option(8, "--batch", min=1),
     size: str = typer.Option("512x384", "--size", help="Model input (and training render) size WxH, multiples "
                              "of 32."),
     render_size: str = typer.Option(None, "--render-size", help="Render the drives at WxH instead of --size "
                                     "(resized for training as at inference)."),
-    time_limit: float | None = typer.Option(45.0, "--time-limit", min=0.1,
+    time_limit: float | None = typer.Option(52.0, "--time-limit", min=0.1,
                                             help="Minutes of training (rendering not counted); the learning rate "
                                                  "anneals by elapsed time too."),
     resume: bool = typer.Option(False, "--resume", help="Reuse OUT/data and continue from OUT/checkpoint.pt."),
     workers: int = typer.Option(2, "--workers", min=1, help="Processes rendering the drives."),
     seed: int = typer.Option(0, "--seed"),
-    backbone: str = typer.Option("vit", "--backbone", help="vit (MaskNet's ViT + URD branches) | cnn (a strided conv "
-                                 "pyramid of the same widths: fewer FLOPs per step on a CPU)."),
+    backbone: str = typer.Option("cnn", "--backbone", help="cnn (a strided conv pyramid; the shipped model, fewer "
+                                 "FLOPs per step on a CPU) | vit (MaskNet's ViT + URD branches)."),
 ) -> None:
     """MaskNet for the 12 HDD part classes on simulated drives (5 training brands; 2 brands and bent lids held
     out for `bench disassembly-parts`); defaults fit in about an hour on 2 cores."""

@@ -37,10 +37,13 @@ TRAIN_MISPLACED_P = 0.05
 #: variant -> (camera view the frames come from, MaskNet modalities)
 VARIANTS = {"rgb": ("top", "rgb"), "rgbxyz": ("rgbd", "rgbxyz")}
 DEFAULT_INPUT_SIZE = (512, 384)  # (W, H): the drives' 4:3 aspect, multiples of 32
-#: Defaults sized for <= 60 min on 2 cores: ~0.5 s per drive to render (2 workers) + a 45-minute training budget.
-DEFAULT_DRIVES = 600
-DEFAULT_EPOCHS = 16
-DEFAULT_TIME_LIMIT_MIN = 45.0
+#: Defaults sized for <= 60 min on 2 cores: ~0.1-0.5 s per drive to render (2 workers) + a 52-minute training budget.
+DEFAULT_DRIVES = 1000
+DEFAULT_EPOCHS = 28
+DEFAULT_TIME_LIMIT_MIN = 52.0
+#: ``cellsight train parts``'s backbone: the shipped model's recipe (CLI defaults: 1 000 drives, 28 epochs, 52 min,
+#: cnn) reached mask AP 69.5 on the held-out drives; rendering 1 000 drives takes a few minutes (BENCHMARKS.md).
+DEFAULT_BACKBONE = "cnn"
 
 
 def check_variant(variant: str) -> tuple[str, str]:
