@@ -38,12 +38,11 @@ TRAIN_MISPLACED_P = 0.05
 VARIANTS = {"rgb": ("top", "rgb"), "rgbxyz": ("rgbd", "rgbxyz")}
 DEFAULT_INPUT_SIZE = (512, 384)  # (W, H): the drives' 4:3 aspect, multiples of 32
 #: Defaults sized for <= 60 min on 2 cores: ~0.1-0.5 s per drive to render (2 workers) + a 52-minute training budget.
+#: With ``cellsight train parts``'s default ``--backbone cnn`` they are the shipped model's recipe (mask AP 69.5 on
+#: the held-out drives, BENCHMARKS.md).
 DEFAULT_DRIVES = 1000
 DEFAULT_EPOCHS = 28
 DEFAULT_TIME_LIMIT_MIN = 52.0
-#: ``cellsight train parts``'s backbone: the shipped model's recipe (CLI defaults: 1 000 drives, 28 epochs, 52 min,
-#: cnn) reached mask AP 69.5 on the held-out drives; rendering 1 000 drives takes a few minutes (BENCHMARKS.md).
-DEFAULT_BACKBONE = "cnn"
 
 
 def check_variant(variant: str) -> tuple[str, str]:
@@ -168,7 +167,7 @@ def write_parts_card(path: Path, m: dict[str, Any]) -> None:
            else "the 45-degree D405-like RGB-D camera (`rgbd/`)")
     trunk = (f"ViT d = {c['dim']}, {c['depth']} layers, patch {c['patch']}" if c.get("backbone", "vit") == "vit"
              else f"CNN backbone, widths {'/'.join(map(str, c['widths']))} at strides 4-32")
-    bb = " --backbone cnn" if c.get("backbone") == "cnn" else ""
+    bb = f" --backbone {c.get('backbone', 'vit')}"
     if m.get("time_limit_min") is not None:
         bb += f" --time-limit {m['time_limit_min']:g}"
     path.write_text(f"""# masknet.onnx — HDD part segmentation, `{p['variant']}` variant (MaskNet {c['name']})

@@ -90,7 +90,7 @@ def extract_caps(frame: RGBDFrame, rack: RackModel, T_world_rack: np.ndarray,
         slots = [tuple(s) for s in slots]
         check = [tuple(s) for s in check if tuple(s) not in slots]
         wanted = set(slots) | set(check)
-    if slots is not None:  # only the neighbourhood of the requested slots matters (and it is ~10x fewer points)
+        # only the neighbourhood of the requested slots matters (and it is ~10x fewer points)
         S = np.array([rack.slot_xy(r, c) for r, c in sorted(wanted)]).reshape(-1, 2)
         near = np.zeros(len(P), bool)
         for s_xy in S:
