@@ -118,11 +118,15 @@ def test_a_look_alike_of_a_known_type_is_new(cap_sets):
 def test_view_gains_bring_each_view_to_the_scans_mean_plate():
     from cellsight.recognize.features import view_gains
 
-    g = view_gains({"a": np.array([0.2, 0.4, 0.8]), "b": np.array([0.8, 0.4, 0.2]), "c": None})
+    plates = {"a": np.array([0.2, 0.4, 0.8]), "b": np.array([0.8, 0.4, 0.2]), "c": None}
+    g = view_gains(plates, strength=1.0)
     mean = np.sqrt(np.array([0.2, 0.4, 0.8]) * np.array([0.8, 0.4, 0.2]))
     np.testing.assert_allclose(g["a"] * [0.2, 0.4, 0.8], mean, rtol=1e-6)
     np.testing.assert_allclose(g["b"] * [0.8, 0.4, 0.2], mean, rtol=1e-6)
     assert g["c"] is None
+    half = view_gains(plates)  # the default: half of the correction (the plate's colour itself varies by view)
+    np.testing.assert_allclose(half["a"], np.sqrt(g["a"]), rtol=1e-6)
+    np.testing.assert_allclose(half["a"] * half["b"], [1.0, 1.0, 1.0], rtol=1e-6)
     assert view_gains({"a": np.ones(3)}) == {"a": None}  # one view: nothing to compare with
 
 

@@ -25,20 +25,22 @@ KNOWN = ("serum_red_13x100", "heparin_green_13x75", "urine_yellow_16x75", "edta_
 NEW = ("serum_red_16x100", "lithium_green_13x75")
 
 
-def _run_scan(out: Path, index: int, names: tuple[str, ...], n: int, lib: Any) -> tuple[dict, dict]:
+def _run_scan(out: Path, seed: int, index: int, names: tuple[str, ...], n: int, lib: Any
+              ) -> tuple[dict, dict]:
     from cellsight.cells.tuberack.active import simulated_scan
     from cellsight.cells.tuberack.analyze import analyze_scan
     from cellsight.core.rack import RackModel
     from cellsight.sim.scenes.tuberack import TubeRackConfig
 
     cfg = TubeRackConfig(tubes=(n, n), types=(len(names), len(names)), type_names=names)
-    simulated_scan(out, EVAL_SEED, index, cfg)
+    simulated_scan(out, seed, index, cfg)
     res = analyze_scan(out, RackModel.standard(), lib, scan_id=f"{out.name}")
     gt = json.loads((out / "gt.json").read_text())
     return res, gt
 
 
-def run(reps: int = 2, progress: Any = None) -> dict[str, Any]:
+def run(reps: int = 2, progress: Any = None, seed: int = EVAL_SEED) -> dict[str, Any]:
+    """The protocol's summary; ``seed`` draws the racks (EVAL_SEED: the recorded benchmark)."""
     from cellsight.recognize.library import TypeLibrary
 
     cells = [(k, n, r) for k in (2, 3, 4) for n in (10, 20, 30) for r in range(reps)]
@@ -50,7 +52,7 @@ def run(reps: int = 2, progress: Any = None) -> dict[str, Any]:
             known = KNOWN[:k]
             base_lib = Path(tmp) / f"lib_{k}_{n}_{r}.sqlite"
             with TypeLibrary(base_lib) as lib:
-                res0, gt0 = _run_scan(Path(tmp) / f"b{base}", base, known, n, lib)
+                res0, gt0 = _run_scan(Path(tmp) / f"b{base}", seed, base, known, n, lib)
             votes: dict[int, Counter] = {}
             for s in res0["slots"]:
                 if s.get("type_id") is not None:
@@ -66,7 +68,7 @@ def run(reps: int = 2, progress: Any = None) -> dict[str, Any]:
                 with TypeLibrary(lib_path) as lib:
                     names = known + NEW[:extra]
                     before = {t.id for t in lib.types()}
-                    res, gt = _run_scan(Path(tmp) / f"e{base}_{extra}", base + idx, names, n, lib)
+                    res, gt = _run_scan(Path(tmp) / f"e{base}_{extra}", seed, base + idx, names, n, lib)
                     for s in res["slots"]:
                         t = gt["types"][s["row"]][s["col"]]
                         if t is None:
@@ -92,5 +94,5 @@ def run(reps: int = 2, progress: Any = None) -> dict[str, Any]:
                        "new_type": min(r["new_type_accuracy"] for r in rows)},
         "paper": {"matching_accuracy": 0.867, "new_type_accuracy": 0.588, "known_types": 4},
         "targets": {"matching_accuracy": 0.99, "new_type_accuracy": 0.97, "per_cell": True},
-        "eval_seed": EVAL_SEED, "date": time.strftime("%Y-%m-%d"),
+        "eval_seed": seed, "date": time.strftime("%Y-%m-%d"),
     }

@@ -115,12 +115,14 @@ def tuberack_types(
     out: Path = typer.Option(Path("bench_out/tuberack-types"), "--out", help="Folder for summary.json."),
     quick: bool = typer.Option(False, "--quick", help="1 repetition per cell instead of 2."),
     reps: int = typer.Option(2, "--reps", min=1),
+    seed: int = typer.Option(None, "--seed", help="Scene seed of the racks (default 930000, the recorded "
+                             "benchmark; another seed draws other racks, lamps and cameras)."),
 ) -> None:
     """Table III: matching and new-type accuracy with 2/3/4 known types x 10/20/30 tubes, look-alikes included."""
-    from cellsight.bench.tuberack_types import run
+    from cellsight.bench.tuberack_types import EVAL_SEED, run
     from cellsight.cli.common import progress
 
-    s = run(1 if quick else reps, progress=progress)
+    s = run(1 if quick else reps, progress=progress, seed=EVAL_SEED if seed is None else seed)
     write_json(s, out / "summary.json")
     say("known types  tubes  matching  new-type   (paper, 4 known: matching 86.7 %, new-type 58.8 %)")
     for r in s["rows"]:

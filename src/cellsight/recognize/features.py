@@ -1,17 +1,19 @@
 """Cap features for open-set type recognition: colour of the cap's centre and rim, and its metric geometry.
 
-Default vector (``FEATURE_VERSION`` "cap-v2"; each component divided by its spread across scans on simulated caps,
+Default vector (``FEATURE_VERSION`` "cap-v3"; each component divided by its spread across scans on simulated caps,
 ``SCALE``, so one unit is "one sigma" of what the same type does between racks, lamps and cameras):
 
-- per region (the inner disc r < 0.45 R and the outer ring 0.6 R < r < 0.85 R, short of the border, whose pixels
-  mix with what lies around the cap; a ring cap differs between the two):
+- per region (the inner disc r < 0.45 R and the outer ring 0.7 R < r <= 0.95 R, R the mask's 97th-percentile
+  radius, so the ring stays short of the border, whose pixels mix with what lies around the cap; a ring cap
+  differs between the two):
   hue, chroma and lightness of the median colour in *linear* RGB. Hue is the angle of the colour around the grey
   axis: a change of lamp intensity or exposure scales every channel and a white specular highlight adds the same
   amount to every channel, and neither moves the hue. It is embedded as chroma-weighted (cos, sin), so the hue of a
-  near-grey cap, which is noise, weighs nothing. Chroma = (max - min) / max; lightness = log of the channel mean,
-  down-weighted (it follows the lighting).
+  near-grey cap, which is noise, weighs nothing. Chroma = (max - min) / max; lightness = log of the channel mean (it
+  follows the lighting: a cap in a neighbour's shadow is darker).
 - per view, the colour is first corrected by the rack plate seen in that view, relative to the scan's mean plate
-  colour: what the camera's exposure and white balance did to this view alone is undone. Clipped pixels (a channel
+  colour, at half strength: part of what the camera's exposure and white balance did to this view alone is undone
+  (the plate's own colour varies between views about as much; see ``view_gains``). Clipped pixels (a channel
   >= 250) are left out; a region clipped throughout takes the other region's colour.
 - diameter (mm) and height of the cap top above the rack (mm, i.e. tube length + cap): separate the same-colour
   look-alikes of different size (serum_red 13x100 vs 16x100), which the paper's embedding confused.
@@ -19,6 +21,10 @@ Default vector (``FEATURE_VERSION`` "cap-v2"; each component divided by its spre
 
 The first version ("cap-v1": CIELAB medians) mixed the lighting into a* and b*: a cap's a*, b* moved by 2-4 units
 between scans (their lightness changes with the lamp), so known types came back as new ones.
+"cap-v3" computes the same quantities as "cap-v2" with ``SCALE`` measured again (see there): "cap-v2"'s scales
+were guesses about twice the measured spread, and the hue, which separates the green look-alikes, was the most
+over-estimated (sigma 0.9 degrees, not 2), so the greens lay only ~9 "units" apart; they are ~20 apart now. And the
+per-view plate correction is applied at half strength (``view_gains``).
 """
 
 from __future__ import annotations
@@ -32,15 +38,18 @@ from cellsight.core.geometry import transform_points
 from cellsight.core.rack import RackModel
 from cellsight.core.transforms import invert
 
-FEATURE_VERSION = "cap-v2"
+FEATURE_VERSION = "cap-v3"
 NAMES = ("hue_x_in", "hue_y_in", "chroma_in", "light_in", "hue_x_out", "hue_y_out", "chroma_out", "light_out",
          "diameter_mm", "height_mm", "relief_mm")
-#: Spread of each component across scans on simulated D405 scans of seed 940 000 (8 racks of the six benchmark
-#: types; calibration only, the benchmark uses 930 000): robust sigma per type, median over the types, rounded up
-#: where a type's tail is heavier (chroma 0.06-0.09 -> 0.1, log lightness 0.2-0.3 -> 0.5, diameter 0.04-0.12 mm ->
-#: 0.2). Hue sigma ~1 degree for a saturated cap; 2 degrees leaves room for the clipped centre of a bright yellow.
-HUE_SIGMA_DEG = 2.0
-SCALE = np.array([1.0, 1.0, 0.1, 0.5, 1.0, 1.0, 0.1, 0.5, 0.2, 0.3, 0.3], np.float32)
+#: Spread of each component across scans, measured on simulated D405 scans of seed 940 000 (12 racks of 30 tubes of
+#: the six tube-types benchmark types; calibration only, the benchmark uses 930 000): the RMS deviation of a tube
+#: from its type's mean over all types, one value per kind (the hue's two components and the two regions share
+#: one), with the half-strength plate correction of ``view_gains``. Hue sigma 0.9 degrees at full chroma
+#: (``HUE_SIGMA_DEG``), chroma 0.057, log lightness 0.23, diameter 0.12 mm, top height 0.13 mm, relief 0.056 mm.
+#: The tails are heavy (a cap in a neighbour's shadow is darker and takes the ambient's tint): the farthest of the
+#: 360 tubes lay ~10 sigma from its type's mean.
+HUE_SIGMA_DEG = 0.9
+SCALE = np.array([1.0, 1.0, 0.057, 0.23, 1.0, 1.0, 0.057, 0.23, 0.12, 0.13, 0.056], np.float32)
 #: 8-bit values at or above this count as clipped; a region's clipped pixels are left out when MIN_PIXELS
 #: others remain in it.
 CLIPPED, MIN_PIXELS = 250, 20
@@ -131,11 +140,19 @@ def cap_features(rgb: np.ndarray, cap: Cap, gain: np.ndarray | None = None) -> n
     return f / SCALE
 
 
-def view_gains(plates: dict[str, np.ndarray | None]) -> dict[str, np.ndarray | None]:
-    """Per-view colour gains from each view's plate colour: the scan's (geometric) mean plate colour / the view's.
-    Views without a plate measurement, or a scan with fewer than two, get None (no correction)."""
+def view_gains(plates: dict[str, np.ndarray | None], strength: float = 0.5) -> dict[str, np.ndarray | None]:
+    """Per-view colour gains from each view's plate colour: (the scan's geometric-mean plate colour / the view's)
+    ** ``strength``. Views without a plate measurement, or a scan with fewer than two, get None (no correction).
+
+    Half strength by default: each close-up view sees another patch of the plate, under another lamp angle, with
+    its own share of specular highlight (white, which on a yellow plate is most of the blue), so the plate's colour
+    moves between views by about as much as the camera's white balance does. On the calibration scans (12 racks
+    each of seeds 940 000 and 945 000, the offline Table III protocol) the cross-scan hue spread was 1.0 / 1.3 / 2.1
+    (in units of the full-strength spread) at strength 1 / 0.5 / 0 on 940 000, but at strength 1 the scans of
+    945 000 went wrong (matching 92.6-95.8 % at limits 12-14, against 99.8-99.96 % at 0.5; on one of its yellow
+    racks the plate's blue moved by 18 % (sd) between views)."""
     seen = {k: np.maximum(v, 1e-4) for k, v in plates.items() if v is not None}
     if len(seen) < 2:
         return {k: None for k in plates}
     mean = np.exp(np.mean(np.log(np.stack(list(seen.values()))), axis=0))
-    return {k: (mean / seen[k]).astype(np.float32) if k in seen else None for k in plates}
+    return {k: ((mean / seen[k]) ** strength).astype(np.float32) if k in seen else None for k in plates}

@@ -1,7 +1,7 @@
 """Open-set assignment: match features to known type prototypes within a calibrated distance, group the rest into
 new types.
 
-Distances are Euclidean in the scaled feature space of ``features.py`` (one unit ~ one within-type sigma). A tube
+Distances are Euclidean in the scaled feature space of ``features.py`` (one unit ~ one cross-scan sigma). A tube
 matches the nearest known type when its distance is within ``max(threshold, spread_factor x spread)`` of that type's
 prototype; otherwise it is unknown. Unknowns are grouped by average-linkage agglomerative clustering cut at
 ``group_threshold`` (the default: every group is a new type, a lone tube included) or by HDBSCAN (scikit-learn; the
@@ -27,13 +27,15 @@ from cellsight.core.errors import UsageError
 
 @dataclass(frozen=True)
 class OpenSetConfig:
-    # Calibrated on simulated racks of seed 940 000 (not the benchmark's): a tube's distance to its type's prototype
-    # from other racks is ~1.8 units (p99 ~7, the lit centre of a clipped yellow cap); the closest look-alike,
-    # lithium vs heparin green, lies ~9 from heparin's prototype (p5 7.8), the red sizes ~13.
-    threshold: float = 7.0
+    # Calibrated on simulated racks of seeds 940 000 and 945 000 (12 of 30 tubes each; not the benchmark's 930 000)
+    # in cap-v3 units (one unit = one cross-scan sigma): a tube lies a median ~3 units from its type's mean, p95 ~7,
+    # at most ~10 (a cap in a neighbour's shadow); the look-alikes' means lie ~20 (greens) and ~24 (reds) apart. In
+    # the offline Table III protocol a limit of 12 / 13 / 14 gave matching 99.8 / 99.96 / 99.96 % and new-type
+    # 99.7 / 99.4 / 99.1 % on 945 000 (100 % and >= 99.9 % on 940 000).
+    threshold: float = 13.0
     spread_factor: float = 2.5  # a type whose own tubes spread more gets a wider limit
     grouping: str = "agglomerative"  # or "hdbscan"
-    group_threshold: float = 7.0
+    group_threshold: float = 13.0
     # "tubes": each tube is matched on its own, the unmatched ones are grouped (the paper's order). "groups": the
     # scan's tubes are grouped first and each group's mean is matched, so n tubes of a type average their noise.
     order: str = "tubes"
