@@ -37,13 +37,29 @@ def test_assign_by_tubes_or_by_groups():
     own = np.array([[0.5, 0.3], [-0.4, 0.6], [0.2, -0.7]])
     new = np.array([[8.0, 0.0]]) + np.array([[-2.0, 0.0], [2.0, 0.0], [0.0, 1.5], [-1.5, -1.0], [1.5, -0.5]])
     F = np.concatenate([own, new])
-    cfg = OpenSetConfig(threshold=7.0, spread_factor=2.5, group_threshold=7.0)
+    cfg = OpenSetConfig(threshold=7.0, spread_factor=2.5, group_threshold=7.0, rivals=False)
     j, g = assign(F, P, spread, cfg)
     assert (j[:3] == 0).all() and (j[3:] == 0).any()  # tube by tube: a look-alike tube is absorbed
+    # With rivals (the default), the absorbed tube (at 6, 0) lies nearer the centre of the scan's new group than the
+    # prototype, and joins the group; the known type's own tubes stay.
+    j, g = assign(F, P, spread, OpenSetConfig(threshold=7.0, spread_factor=2.5, group_threshold=7.0))
+    assert (j[:3] == 0).all() and (j[3:] == -1).all() and len(set(g[3:])) == 1 and (g[:3] == -1).all()
     j, g = assign(F, P, spread, OpenSetConfig(threshold=7.0, spread_factor=2.5, group_threshold=7.0, order="groups"))
     assert (j[:3] == 0).all() and (j[3:] == -1).all() and len(set(g[3:])) == 1 and (g[:3] == -1).all()
     with pytest.raises(UsageError):
         assign(F, P, spread, OpenSetConfig(order="sideways"))
+
+
+def test_rivals_only_take_tubes_nearer_a_new_group():
+    """Exact case: prototype at 0; the scan's new group {10, 12} has its centre at 11. A matched tube at 5 is nearer
+    the prototype (5 < 6) and stays; one at 7 is nearer the group's centre (4 < 7) and joins it; a tube at -3 stays."""
+    P, spread = np.zeros((1, 1)), np.array([0.0])
+    F = np.array([[-3.0], [5.0], [7.0], [10.0], [12.0]])
+    cfg = OpenSetConfig(threshold=8.0, spread_factor=1.0, group_threshold=8.0)
+    j, g = assign(F, P, spread, cfg)
+    assert j.tolist() == [0, 0, -1, -1, -1] and g[2] == g[3] == g[4] >= 0
+    j, _ = assign(F, P, spread, OpenSetConfig(threshold=8.0, spread_factor=1.0, group_threshold=3.5))
+    assert j.tolist() == [0, 0, 0, -1, -1]  # the group's centre (11) is 4 away: beyond group_threshold 3.5
 
 
 @pytest.mark.parametrize("grouping", ["hdbscan", "agglomerative"])

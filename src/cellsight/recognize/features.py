@@ -112,9 +112,12 @@ def clipped_fraction(rgb: np.ndarray, mask: np.ndarray) -> float:
     return float((px >= CLIPPED).any(axis=1).mean()) if len(px) else 0.0
 
 
-def cap_features(rgb: np.ndarray, cap: Cap, gain: np.ndarray | None = None) -> np.ndarray:
+def cap_features(rgb: np.ndarray, cap: Cap, gain: np.ndarray | None = None, geometry: Cap | None = None
+                 ) -> np.ndarray:
     """Scaled feature vector (len(NAMES),) of one extracted cap in its view's RGB image; ``gain`` (3,) multiplies
-    the linear colour first (the view's plate correction, see ``view_gain``)."""
+    the linear colour first (the view's plate correction, see ``view_gains``). ``geometry``: the same cap extracted
+    in another view, whose diameter, height and relief are used instead (the view with the least clipped colour is
+    not always the one that sees the whole cap)."""
     ys, xs = np.nonzero(cap.mask)
     px = rgb[ys, xs]
     ok = (px < CLIPPED).all(axis=1)  # a clipped channel has lost its value, and the pixel's hue with it
@@ -136,7 +139,8 @@ def cap_features(rgb: np.ndarray, cap: Cap, gain: np.ndarray | None = None) -> n
         inner = outer
     if not out_ok and in_ok and outer[2] > CLIPPED_CHROMA:
         outer = inner
-    f = np.concatenate([inner, outer, [cap.diameter_mm, cap.height_above_rack_mm, cap.relief_mm]]).astype(np.float32)
+    geo = cap if geometry is None else geometry
+    f = np.concatenate([inner, outer, [geo.diameter_mm, geo.height_above_rack_mm, geo.relief_mm]]).astype(np.float32)
     return f / SCALE
 
 

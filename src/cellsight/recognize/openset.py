@@ -10,6 +10,13 @@ paper's choice — its noise points become single-tube types). On four simulated
 (adjusted Rand 1.0); HDBSCAN reached 0.66-1.0 (with 2-4 tubes per type its density estimate is fragile), which is
 the paper's own finding that a more flexible clustering was needed.
 
+Rivals (``OpenSetConfig.rivals``, on by default): after the tube-by-tube match, a matched tube that lies nearer the
+centre of one of the scan's new groups than its prototype joins that group. A scan's own tubes share its lighting
+and camera, so the colour cast that moves a whole scan against the library (what brought lithium-green caps within
+heparin-green's limit) does not move them against each other. On the calibration scans (seeds 940 000 / 945 000,
+the offline Table III protocol, limit 13) it took the new-type accuracy from 100 / 99.4 % to 100 / 100 %, at a cost
+in matching of 0 / 0.2 points (100 / 99.96 -> 100 / 99.75 %).
+
 ``OpenSetConfig.order = "groups"`` groups a scan's tubes first and matches each group's mean instead. On the
 calibration racks (the tube-types benchmark protocol with seed 940 000, one repetition) it did slightly worse than the
 default "tubes": 97.6 % matching / 94.3 % new-type against 98.3 % / 95.2 % (a group can pull a stray tube of
@@ -39,6 +46,9 @@ class OpenSetConfig:
     # "tubes": each tube is matched on its own, the unmatched ones are grouped (the paper's order). "groups": the
     # scan's tubes are grouped first and each group's mean is matched, so n tubes of a type average their noise.
     order: str = "tubes"
+    # With "tubes": a matched tube that lies nearer the centre of one of this scan's new groups than its type's
+    # prototype (and within ``group_threshold`` of that centre) joins the group (see ``assign``).
+    rivals: bool = True
 
 
 def match_known(F: np.ndarray, prototypes: np.ndarray, spreads: np.ndarray, config: OpenSetConfig = OpenSetConfig()
@@ -83,6 +93,25 @@ def group_unknowns(F: np.ndarray, config: OpenSetConfig = OpenSetConfig()) -> np
     raise UsageError(f"unknown grouping {config.grouping!r}; choose agglomerative or hdbscan")
 
 
+def _rival_groups(F: np.ndarray, P: np.ndarray, j: np.ndarray, groups: np.ndarray, config: OpenSetConfig
+                  ) -> tuple[np.ndarray, np.ndarray]:
+    """Matched tubes that lie nearer a new group's centre (this scan's) than their prototype join that group.
+
+    Tubes of one scan share its lighting and camera, so their distances to each other are free of the colour cast
+    that separates a scan from the library's earlier ones: a look-alike tube that the cast brought within the
+    known type's limit still lies nearer the other tubes of its own (new) type in the same scan."""
+    labels = np.unique(groups[groups >= 0])
+    C = np.stack([F[groups == g].mean(axis=0) for g in labels])
+    matched = np.flatnonzero(j >= 0)
+    d_known = np.linalg.norm(F[matched] - P[j[matched]], axis=1)
+    D = np.linalg.norm(F[matched][:, None, :] - C[None], axis=2)
+    k = D.argmin(axis=1)
+    move = (D[np.arange(len(matched)), k] < d_known) & (D[np.arange(len(matched)), k] <= config.group_threshold)
+    j, groups = j.copy(), groups.copy()
+    j[matched[move]], groups[matched[move]] = -1, labels[k[move]]
+    return j, groups
+
+
 def assign(F: np.ndarray, prototypes: np.ndarray, spreads: np.ndarray, config: OpenSetConfig = OpenSetConfig()
            ) -> tuple[np.ndarray, np.ndarray]:
     """(index of the matched prototype or -1, new-type group or -1) for each row of F, in ``config.order``."""
@@ -93,6 +122,9 @@ def assign(F: np.ndarray, prototypes: np.ndarray, spreads: np.ndarray, config: O
         groups = np.full(len(F), -1)
         if len(unknown):
             groups[unknown] = group_unknowns(F[unknown], config)
+            if config.rivals and (j >= 0).any():
+                j, groups = _rival_groups(F, np.asarray(prototypes, np.float32).reshape(len(prototypes), -1), j,
+                                          groups, config)
         return j, groups
     if config.order == "groups":
         labels = group_unknowns(F, config)

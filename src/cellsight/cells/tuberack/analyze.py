@@ -67,8 +67,10 @@ def measure_caps(g: RGBDFrame, views: list[tuple[str, RGBDFrame]], rack: RackMod
     """Cap and feature vector of each slot. A slot is measured in each of its ``config.views_per_slot`` best local
     views and the least occluded, least clipped extraction is kept: a taller neighbour can hide part of a cap in
     one view and not in the next. Slots no local view sees are measured in the global view. Colours are corrected
-    per view by the rack plate (``features.view_gains``). A view where the cap is clipped (a bright yellow under a
-    strong lamp has lost its hue) counts for less: the score is the cap's points x (1 - 0.9 x clipped fraction).
+    per view by the rack plate (``features.view_gains``). For the colour, a view where the cap is clipped (a bright
+    yellow under a strong lamp has lost its hue) counts for less: the score is the cap's points x (1 - 0.9 x clipped
+    fraction). The geometry (diameter, height, relief; the returned Cap) comes from the view with the most cap
+    points, which can be another: a least-clipped view that saw a yellow cap half hidden measured it 2.5 mm small.
     ``check``: empty slots the global view could not see into; a local view that finds a cap there adds it (see
     ``extract_caps``)."""
     ranked = _ranked_views(slots, views, rack, T_world_rack, config.views_per_slot) if views else {}
@@ -86,6 +88,7 @@ def measure_caps(g: RGBDFrame, views: list[tuple[str, RGBDFrame]], rack: RackMod
         jobs["<global>"] = (remaining, [])
     gains = view_gains({name: plate_colour(frames[name], rack, T_world_rack) for name in jobs})
     best: dict[tuple[int, int], tuple[float, Cap, str]] = {}
+    whole: dict[tuple[int, int], Cap] = {}
     for name, (sl, chk) in jobs.items():
         rgb = frames[name].rgb
         for cap in extract_caps(frames[name], rack, T_world_rack, sl, config.caps, check=chk, occupied=slots):
@@ -93,12 +96,14 @@ def measure_caps(g: RGBDFrame, views: list[tuple[str, RGBDFrame]], rack: RackMod
             score = cap.n_points * (1.0 - 0.9 * clipped_fraction(rgb, cap.mask)) if rgb is not None else cap.n_points
             if key not in best or score > best[key][0]:
                 best[key] = (score, cap, name)
+            if key not in whole or cap.n_points > whole[key].n_points:
+                whole[key] = cap
     out = {}
     for key, (_, cap, name) in best.items():
         rgb = frames[name].rgb
         if rgb is None:
             raise InputError("type recognition needs rgb.png in the views")
-        out[key] = (cap, cap_features(rgb, cap, gains[name]))
+        out[key] = (whole[key], cap_features(rgb, cap, gains[name], geometry=whole[key]))
     return out
 
 
