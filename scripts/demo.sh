@@ -44,7 +44,7 @@ $CS types list --library "$OUT/types.sqlite"
 echo "(expected: the second rack brings back ids 1 and 2 and adds one new id for citrate_blue; if a known type ever"
 echo " comes back as a new id, 'cellsight types merge A B' joins them)"
 echo
-echo "== 7. Disassembly: one simulated hard drive (lid off): gaps from the 45-degree RGB-D camera, parts and screws from the top camera"
+echo "== 7. Disassembly: one simulated hard drive (lid off): gaps from the 45-degree RGB-D camera, parts from both cameras, screws from the top camera"
 $CS -q sim hdd --n 1 --seed 5 --start 3 --stages lid_off --table flat --out "$OUT/hdd"
 $CS disassembly analyze "$OUT/hdd/scene_00003" --out "$OUT/predicates.json"
 .venv/bin/python - "$OUT/hdd/scene_00003/gt.json" "$OUT/predicates.json" <<'PY'
