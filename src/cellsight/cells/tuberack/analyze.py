@@ -65,9 +65,10 @@ def measure_caps(g: RGBDFrame, views: list[tuple[str, RGBDFrame]], rack: RackMod
                  slots: list[tuple[int, int]], config: AnalyzeConfig = AnalyzeConfig(),
                  check: list[tuple[int, int]] = ()) -> dict[tuple[int, int], tuple[Cap, np.ndarray]]:
     """Cap and feature vector of each slot. A slot is measured in each of its ``config.views_per_slot`` best local
-    views and the least occluded, least clipped extraction is kept: a taller neighbour can hide part of a cap in
-    one view and not in the next. Slots no local view sees are measured in the global view. Colours are corrected
-    per view by the rack plate (``features.view_gains``). For the colour, a view where the cap is clipped (a bright
+    views and the best extraction is kept (a taller neighbour can hide part of a cap in one view and not in the
+    next): the least occluded one for the geometry, the least occluded and least clipped one for the colour. Slots
+    no local view sees are measured in the global view. Colours are corrected per view by the rack plate
+    (``features.view_gains``). For the colour, a view where the cap is clipped (a bright
     yellow under a strong lamp has lost its hue) counts for less: the score is the cap's points x (1 - 0.9 x clipped
     fraction). The geometry (diameter, height, relief; the returned Cap) comes from the view with the most cap
     points, which can be another: a least-clipped view that saw a yellow cap half hidden measured it 2.5 mm small.
