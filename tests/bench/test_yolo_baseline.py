@@ -15,6 +15,7 @@ import pytest
 from cellsight.bench import yolo_baseline as yb
 from cellsight.cli.main import main
 from cellsight.core.errors import InputError
+from cellsight.io.predictions import load_predictions
 
 CAM = {"width": 64, "height": 48, "fx": 60.0, "fy": 60.0, "cx": 31.5, "cy": 23.5, "depth_scale": 0.001}
 SHAFT = 3  # simulator class id of a camshaft (the pallet preset's only class)
@@ -161,7 +162,7 @@ def test_worker_json_reads_back_as_instances(tmp_path):
     doc = predictions_doc([f0, f1], [masks, np.zeros((0, 48, 64))], [[0.9, 0.5, 0.01], []])
     p = tmp_path / "predictions.json"
     p.write_text(json.dumps(doc))
-    preds = yb.load_predictions(p)
+    preds = load_predictions(p)
     a, b = preds[str(f0.resolve())], preds[str(f1.resolve())]
     assert np.array_equal(a.masks, masks)
     np.testing.assert_allclose(a.scores, [0.9, 0.5, 0.01], atol=1e-4)
@@ -190,19 +191,19 @@ def test_predictions_are_found_through_the_summary_and_bad_files_are_input_error
     (tmp_path / "predictions.json").write_text(json.dumps(doc))
     (tmp_path / "summary.json").write_text(json.dumps({"benchmark": "yolo-baseline", "status": "ok",
                                                        "predictions": "predictions.json"}))
-    assert list(yb.load_predictions(tmp_path / "summary.json")) == [str(f.resolve())]
+    assert list(load_predictions(tmp_path / "summary.json")) == [str(f.resolve())]
     (tmp_path / "skipped.json").write_text(json.dumps({"benchmark": "yolo-baseline", "status": "skipped"}))
     with pytest.raises(InputError, match="holds no predictions"):
-        yb.load_predictions(tmp_path / "skipped.json")
+        load_predictions(tmp_path / "skipped.json")
     (tmp_path / "other.json").write_text(json.dumps({"format": "something else", "frames": []}))
     with pytest.raises(InputError, match="not a YOLO predictions file"):
-        yb.load_predictions(tmp_path / "other.json")
+        load_predictions(tmp_path / "other.json")
     with pytest.raises(InputError, match="cannot read"):
-        yb.load_predictions(tmp_path / "missing.json")
+        load_predictions(tmp_path / "missing.json")
     doc["frames"][0]["image_size"] = [10, 10]
     (tmp_path / "bad.json").write_text(json.dumps(doc))
     with pytest.raises(InputError, match="no masks of its image size"):
-        yb.load_predictions(tmp_path / "bad.json")
+        load_predictions(tmp_path / "bad.json")
 
 
 def test_read_back_predictions_score_like_masknet(tmp_path):
@@ -218,13 +219,13 @@ def test_read_back_predictions_score_like_masknet(tmp_path):
     spurious[40:46, 40:60] = True
     doc = predictions_doc([f], [np.concatenate([gt, spurious])], [[0.9, 0.8, 0.7, 0.6]])
     (tmp_path / "predictions.json").write_text(json.dumps(doc))
-    preds = yb.load_predictions(tmp_path / "predictions.json")
+    preds = load_predictions(tmp_path / "predictions.json")
     s, _, _ = score_model("yolo11n-seg", lambda fr, d: preds[str(d)], [f], yb.SCORE_CONF)
     assert (s["tp"], s["fp"], s["fn"]) == (2, 1, 0)
     assert s["recall"] == 1.0 and s["precision"] == pytest.approx(2 / 3, abs=1e-4)
     doc = predictions_doc([f], [gt[:2]], [[0.9, 0.8]])
     (tmp_path / "predictions.json").write_text(json.dumps(doc))
-    preds = yb.load_predictions(tmp_path / "predictions.json")
+    preds = load_predictions(tmp_path / "predictions.json")
     s, _, _ = score_model("yolo11n-seg", lambda fr, d: preds[str(d)], [f], yb.SCORE_CONF)
     assert s["f1"] == 1.0 and s["map"] == pytest.approx(1.0)
 
@@ -234,8 +235,8 @@ def test_read_back_predictions_score_like_masknet(tmp_path):
 @pytest.mark.skipif(yb.available() is None, reason=yb.NOT_INSTALLED)
 def test_smoke_train_and_predict_on_four_tiny_frames(tmp_path):
     """A 15-second offline train on 4 tiny frames, then predictions for them at their own resolution."""
+    from cellsight.core.classes import PALLET
     from cellsight.io.yolo import export_yolo
-    from cellsight.segment.data import PALLET
 
     frames = [write_frame(tmp_path / "data" / f"pallet_{i:05d}" / "station0",
                           [(4 + i, 12 + i, 4, 60), (20, 28, 8 + 2 * i, 56)], seed=i) for i in range(4)]

@@ -12,7 +12,7 @@ import pytest
 
 from cellsight.calib.points import calibrate_points
 from cellsight.cli.main import main
-from cellsight.io.rle import decode_mask
+from cellsight.core.rle import decode_mask
 
 
 @pytest.fixture(scope="module")

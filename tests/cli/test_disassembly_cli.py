@@ -16,7 +16,7 @@ from cellsight.bench.disassembly_gaps import match_gaps
 from cellsight.cells.disassembly.gaps import detect_gaps
 from cellsight.cli.main import main
 from cellsight.core.frame import load_frame
-from cellsight.io.rle import decode_mask
+from cellsight.core.rle import decode_mask
 from cellsight.sim.scenes.hdd import HddConfig, write_hdd_scene
 
 SEED = 2026  # the benchmark's default seed: the scenes rendered by `sim hdd` are the ones the bench reads

@@ -12,9 +12,10 @@ import yaml
 from pycocotools.coco import COCO
 
 from cellsight.cli.main import main
+from cellsight.core.classes import PALLET
 from cellsight.io.coco import split_frames
+from cellsight.io.labelled import find_frames, load_sample
 from cellsight.io.yolo import mask_to_yolo, merge_polygons
-from cellsight.segment.data import PALLET, find_frames, load_sample
 from cellsight.sim.scenes.pallet import PalletConfig, write_pallet_scene
 
 

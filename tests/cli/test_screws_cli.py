@@ -8,12 +8,13 @@ import cv2
 import numpy as np
 import pytest
 
-from cellsight.bench.disassembly_screws import EVAL_SEED, FULL, precision_recall
+from cellsight.bench.disassembly_screws import EVAL_SEED, FULL
 from cellsight.cells.disassembly.screw_centers import get_center_model
-from cellsight.cells.disassembly.screw_data import load_top
 from cellsight.cells.disassembly.screws import ScrewConfig, Screws
 from cellsight.cli.main import main
+from cellsight.segment.metrics import circle_precision_recall
 from cellsight.sim.scenes.hdd import HddConfig, write_hdd_scene
+from cellsight.sim.screw_data import load_top
 
 
 def run(capsys, argv):
@@ -33,7 +34,7 @@ def _score(scene, doc):
     s = doc["screws"]
     det = Screws(np.array([d["center_px"] for d in s], np.float32).reshape(-1, 2),
                  np.array([d["radius_px"] for d in s], np.float32), np.array([d["score"] for d in s], np.float32))
-    return precision_recall([gts], [det]), len(gts)
+    return circle_precision_recall([gts], [det]), len(gts)
 
 
 def test_screws_on_a_frame_folder(lid_on, tmp_path, capsys):

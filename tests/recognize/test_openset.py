@@ -9,10 +9,10 @@ import pytest
 
 from cellsight.cells.tuberack import localize_rack
 from cellsight.cells.tuberack.caps import extract_caps
+from cellsight.cells.tuberack.features import NAMES, cap_features
 from cellsight.core.errors import UsageError
 from cellsight.core.frame import load_frame
 from cellsight.core.rack import RackModel
-from cellsight.recognize.features import NAMES, cap_features
 from cellsight.recognize.openset import OpenSetConfig, assign, group_unknowns, match_known
 from cellsight.sim.scenes.tuberack import TubeRackConfig, write_tuberack_scan
 
@@ -132,7 +132,7 @@ def test_a_look_alike_of_a_known_type_is_new(cap_sets):
 
 
 def test_view_gains_bring_each_view_to_the_scans_mean_plate():
-    from cellsight.recognize.features import view_gains
+    from cellsight.cells.tuberack.features import view_gains
 
     plates = {"a": np.array([0.2, 0.4, 0.8]), "b": np.array([0.8, 0.4, 0.2]), "c": None}
     g = view_gains(plates, strength=1.0)
@@ -147,7 +147,7 @@ def test_view_gains_bring_each_view_to_the_scans_mean_plate():
 
 
 def test_hue_ignores_intensity_and_white_highlights():
-    from cellsight.recognize.features import colour_stats
+    from cellsight.cells.tuberack.features import colour_stats
 
     green = np.array([[0.02, 0.26, 0.065]] * 30, np.float32)
     a = colour_stats(green)
@@ -161,7 +161,7 @@ def test_hue_ignores_intensity_and_white_highlights():
 
 
 def test_clipped_fraction_counts_pixels_with_any_channel_at_the_limit():
-    from cellsight.recognize.features import CLIPPED, clipped_fraction
+    from cellsight.cells.tuberack.features import CLIPPED, clipped_fraction
 
     rgb = np.full((4, 4, 3), 120, np.uint8)
     rgb[0, :2] = (CLIPPED, CLIPPED, 40)  # a yellow's lit centre: red and green clipped

@@ -10,21 +10,11 @@ import numpy as np
 import pytest
 
 from cellsight.core.camera import CameraIntrinsics
+from cellsight.core.classes import HDD_PART_CLASSES, HDD_PART_NAMES, PALLET, PRESETS
 from cellsight.core.errors import InputError
-from cellsight.segment.data import (
-    DEPTH_NOISE_M,
-    HDD_PART_CLASSES,
-    HDD_PART_NAMES,
-    PALLET,
-    PRESETS,
-    XYZ_SCALE_M,
-    InstanceDataset,
-    find_frames,
-    jitter_colour,
-    load_sample,
-    normalise_xyz,
-    xyz_map,
-)
+from cellsight.core.geometry import xyz_map
+from cellsight.io.labelled import find_frames, load_sample
+from cellsight.segment.data import DEPTH_NOISE_M, XYZ_SCALE_M, InstanceDataset, jitter_colour, normalise_xyz
 from cellsight.sim.scenes.pallet import PalletConfig, write_pallet_scene
 
 CAM = {"width": 32, "height": 24, "fx": 30.0, "fy": 30.0, "cx": 15.5, "cy": 11.5, "depth_scale": 0.001}

@@ -5,11 +5,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from cellsight.bench.depalletize import f1, match_instances
 from cellsight.core.camera import CameraIntrinsics
 from cellsight.core.errors import InputError, NoDataError, UsageError
 from cellsight.core.frame import RGBDFrame
 from cellsight.segment import SEGMENTERS, DepthSegmenter, get_segmenter
+from cellsight.segment.metrics import f1_score, match_label_image
 from cellsight.sim.capture import capture
 from cellsight.sim.render import Renderer
 from cellsight.sim.scenes.pallet import PalletConfig, make_pallet_scene, sensor_rng
@@ -40,10 +40,10 @@ def test_f1_on_unseen_frames(half_res_frames):
         inst = DepthSegmenter().segment(cap.frame)
         gt = ps.view_ground_truth(view, cap.instance_ids)
         visible = {int(k): p["visible_fraction"] for k, p in gt["parts"].items() if p["visible_px"]}
-        m = match_instances(inst.masks, cap.instance_ids, visible)
+        m = match_label_image(inst.masks, cap.instance_ids, visible)
         tp, fp, fn = tp + m["tp"], fp + m["fp"], fn + m["fn"]
         assert inst.masks.shape[1:] == cap.instance_ids.shape and np.all((inst.scores > 0) & (inst.scores <= 1))
-    assert tp >= 40 and f1(tp, fp, fn) >= 0.95, (tp, fp, fn)
+    assert tp >= 40 and f1_score(tp, fp, fn) >= 0.95, (tp, fp, fn)
 
 
 def test_match_counts_ignore_barely_visible_parts():
@@ -51,9 +51,9 @@ def test_match_counts_ignore_barely_visible_parts():
     ids[:, :5], ids[:, 5:] = 3, 4
     pred = np.stack([ids == 3, ids == 4, np.zeros_like(ids, bool)])
     pred[2, 0, 0] = True
-    assert match_instances(pred[:2], ids, {3: 0.9, 4: 0.2}) == {"tp": 1, "fp": 0, "fn": 0, "ignored": 1}
-    assert match_instances(pred[:1], ids, {3: 0.9, 4: 0.9}) == {"tp": 1, "fp": 0, "fn": 1, "ignored": 0}
-    assert f1(1, 0, 1) == pytest.approx(2 / 3)
+    assert match_label_image(pred[:2], ids, {3: 0.9, 4: 0.2}) == {"tp": 1, "fp": 0, "fn": 0, "ignored": 1}
+    assert match_label_image(pred[:1], ids, {3: 0.9, 4: 0.9}) == {"tp": 1, "fp": 0, "fn": 1, "ignored": 0}
+    assert f1_score(1, 0, 1) == pytest.approx(2 / 3)
 
 
 def test_empty_pallet_has_no_instances():

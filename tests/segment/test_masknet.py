@@ -195,8 +195,8 @@ def test_train_writes_model_and_resumes(tiny_model, pallet_frames):
 
 
 def test_segmenter_registry_runs_the_onnx_model(tiny_model, pallet_frames):
+    from cellsight.io.labelled import find_frames
     from cellsight.segment import get_segmenter
-    from cellsight.segment.data import find_frames
 
     out, _ = tiny_model
     frame = load_frame(find_frames(pallet_frames)[0])
@@ -216,7 +216,7 @@ def test_segmenter_registry_runs_the_onnx_model(tiny_model, pallet_frames):
                          ids=["tall-stack", "last-layer-on-the-deck"])
 def test_shipped_model_finds_the_shafts_of_a_held_out_pallet(tmp_path, layers, seeds, min_f1):
     from cellsight.bench.masknet import drop_ignored, ground_truth
-    from cellsight.segment.data import find_frames
+    from cellsight.io.labelled import find_frames
     from cellsight.segment.masknet.infer import MaskNetSegmenter
     from cellsight.segment.metrics import evaluate
     from cellsight.train.masknet import simulate_pallets
@@ -263,7 +263,7 @@ def test_fine_tune_starts_from_the_checkpoint_and_keeps_its_config(tiny_model, p
     assert "Fine-tuned" in (tmp_path / "ft" / "MODEL_CARD.md").read_text()
     with pytest.raises(InputError):
         train(tmp_path / "ft2", epochs=1, data_dirs=[pallet_frames], init=tmp_path / "none.pt", log=lambda s: None)
-    from cellsight.segment.data import HDD_PARTS
+    from cellsight.core.classes import HDD_PARTS
 
     with pytest.raises(UsageError):  # a 1-class checkpoint cannot start a 12-class model
         train(tmp_path / "ft4", epochs=1, data_dirs=[pallet_frames], preset=HDD_PARTS, init=out / "checkpoint.pt",

@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 from scipy import ndimage
 
+from cellsight.core import classes
 from cellsight.core.errors import UsageError
 from cellsight.core.frame import load_frame
 from cellsight.core.geometry import transform_points
@@ -205,7 +206,7 @@ def test_scene_folder_layout(lid_on):
     # depth_gt.png is the top camera's exact z in 0.1 mm units: the drive lies 0.31 .. 0.36 m below it.
     d = read_u16(lid_on / "top" / "depth_gt.png").astype(float) * 1e-4
     cls = read_u16(lid_on / "top" / "classes.png")
-    drive = (cls >= 1) & (cls <= hp.SCREW_CLASS)
+    drive = (cls >= 1) & (cls <= classes.SCREW_CLASS)
     assert drive.sum() > 1000 and 0.3 < np.median(d[drive]) < 0.36
 
 
@@ -296,11 +297,11 @@ def test_lid_off_gt_counts_what_lies_in_the_cavity():
 
 def check_labels(scene: Path) -> None:
     gt = gt_of(scene)
-    inst_class = {i["id"]: hp.CLASS_ID[i["class"]] for i in gt["instances"]}
-    assert set(gt["classes"]) == {str(k) for k in hp.CLASSES}
+    inst_class = {i["id"]: classes.CLASS_ID[i["class"]] for i in gt["instances"]}
+    assert set(gt["classes"]) == {str(k) for k in classes.CLASSES}
     for view in ("top", "rgbd"):
         cls, inst = read_u16(scene / view / "classes.png"), read_u16(scene / view / "instances.png")
-        assert set(np.unique(cls).tolist()) <= set(hp.CLASSES)
+        assert set(np.unique(cls).tolist()) <= set(classes.CLASSES)
         ids = set(np.unique(inst).tolist()) - {0}
         assert ids <= set(inst_class)
         for i in ids:  # each instance's pixels carry its class
@@ -314,7 +315,7 @@ def test_label_images_use_the_taxonomy(lid_on, lid_off):
     check_labels(lid_on)
     check_labels(lid_off)
     cls = read_u16(lid_off / "top" / "classes.png")
-    assert {hp.CLASS_ID[n] for n in ("base", "platter", "clamp", "head_stack", "screw", "table")} <= set(
+    assert {classes.CLASS_ID[n] for n in ("base", "platter", "clamp", "head_stack", "screw", "table")} <= set(
         np.unique(cls).tolist())
 
 
@@ -351,10 +352,10 @@ def test_every_gt_screw_is_visible_from_the_top(lid_off):
 # ------------------------------------------------------------------------------------------------ taxonomy
 
 def test_taxonomy_is_complete_and_every_class_is_built():
-    assert sorted(hp.PART_CLASSES) == list(range(1, 13)) and len(set(hp.PART_CLASSES.values())) == 12
-    assert (hp.SCREW_CLASS, hp.TABLE_CLASS) == (13, 14)
-    assert hp.CLASSES == {0: "background", **hp.PART_CLASSES, 13: "screw", 14: "table"}
-    assert all(hp.CLASS_ID[v] == k for k, v in hp.CLASSES.items())
+    assert sorted(classes.PART_CLASSES) == list(range(1, 13)) and len(set(classes.PART_CLASSES.values())) == 12
+    assert (classes.SCREW_CLASS, classes.TABLE_CLASS) == (13, 14)
+    assert classes.CLASSES == {0: "background", **classes.PART_CLASSES, 13: "screw", 14: "table"}
+    assert all(classes.CLASS_ID[v] == k for k, v in classes.CLASSES.items())
     assert len(hp.BRANDS) == 7 and len(set(hp.BRAND_NAMES)) == 7
     built: set[int] = set()
     for stage in hp.STAGES:

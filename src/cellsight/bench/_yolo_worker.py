@@ -111,7 +111,7 @@ def cmd_train(a: argparse.Namespace) -> int:
     return 0
 
 
-def _rle(mask):  # (H, W) bool -> COCO compressed RLE, as cellsight.io.rle.encode_mask writes it
+def _rle(mask):  # (H, W) bool -> COCO compressed RLE, as cellsight.core.rle.encode_mask writes it
     import numpy as np
     from pycocotools import mask as mask_utils
 

@@ -18,48 +18,12 @@ from typing import Any
 
 import numpy as np
 
+from cellsight.segment.metrics import f1_score, match_label_image
+
 EVAL_SEED = 990_000
 PAPER = {"success_rate": "0.96-0.98", "grasp_err_mm": {"mean": 5.61, "max": 9.85}, "masknet_f1": 0.975}
 TARGETS = {"success_rate": 0.995, "grasp_err_mm": {"mean": 2.0, "max": 5.0}, "segmenter_f1": 0.95,
            "plan_ms": 200.0}
-
-
-def match_instances(masks: np.ndarray, instance_ids: np.ndarray, visible: dict[int, float], iou: float = 0.6,
-                    min_visible: float = 0.5) -> dict[str, Any]:
-    """Greedy one-to-one matching of predicted ``masks`` (N, H, W) to the ground-truth label image.
-
-    Ground truth counted: shafts with visible fraction >= ``min_visible`` (``visible`` maps id -> fraction). A
-    prediction whose best ground truth is a less visible shaft is ignored (neither TP nor FP)."""
-    pairs = []
-    for k, m in enumerate(masks):
-        vals, cnt = np.unique(instance_ids[m], return_counts=True)
-        for v, n in zip(vals, cnt):
-            if int(v) in visible:
-                union = int(m.sum()) + int((instance_ids == v).sum()) - int(n)
-                pairs.append((n / union, k, int(v)))
-    pairs.sort(reverse=True)
-    used_p, used_g, tp, ignored = set(), set(), 0, 0
-    for q, k, v in pairs:
-        if q < iou or k in used_p or v in used_g:
-            continue
-        used_p.add(k)
-        used_g.add(v)
-        if visible[v] >= min_visible:
-            tp += 1
-        else:
-            ignored += 1
-    for k in set(range(len(masks))) - used_p:  # unmatched predictions over a barely visible shaft are ignored
-        vals, cnt = np.unique(instance_ids[masks[k]], return_counts=True)
-        best = int(vals[np.argmax(cnt)])
-        if best in visible and visible[best] < min_visible:
-            ignored += 1
-    n_gt = sum(1 for f in visible.values() if f >= min_visible)
-    fp = len(masks) - tp - ignored
-    return {"tp": tp, "fp": fp, "fn": n_gt - tp, "ignored": ignored}
-
-
-def f1(tp: int, fp: int, fn: int) -> float:
-    return 2 * tp / (2 * tp + fp + fn) if tp + fp + fn else 1.0
 
 
 def evaluate_frames(ps: Any, plan_config: Any) -> dict[str, Any]:
@@ -81,7 +45,7 @@ def evaluate_frames(ps: Any, plan_config: Any) -> dict[str, Any]:
         plan = plan_frame(cap.frame, plan_config, ps.T_robot_camera(view))
         out["plan_ms"].append(plan.timing_ms["total"])
         masks = plan.instances.masks if len(plan.instances) else np.zeros((0, *cap.instance_ids.shape), bool)
-        for k, v in match_instances(masks, cap.instance_ids, visible).items():
+        for k, v in match_label_image(masks, cap.instance_ids, visible).items():
             out[k] += v
         out["frames"] += 1
         # The top layer as this frame sees it: shafts at least half visible and not cut by the image border.
@@ -104,8 +68,8 @@ def run(pallets: int = 10, layers: int | None = 2, lengths: tuple[str, ...] = ("
     from cellsight.bench.sim import cpu_name
     from cellsight.calib.report import residual_plot
     from cellsight.cells.depalletize.grasp import GraspConfig
-    from cellsight.cells.depalletize.loop import LoopConfig, run_pallet, summarize
     from cellsight.cells.depalletize.pipeline import PlanConfig
+    from cellsight.hw.sim_pallet import LoopConfig, run_pallet, summarize
     from cellsight.sim.scenes.pallet import PalletConfig, make_pallet_scene
 
     t_start = time.perf_counter()
@@ -144,7 +108,7 @@ def run(pallets: int = 10, layers: int | None = 2, lengths: tuple[str, ...] = ("
         "benchmark": "depalletize", **{k: total[k] for k in ("success_rate", "picks", "failures", "halted",
                                                                 "grasp_err_mm", "double_picks", "missed")},
         "cycle_s": total.get("cycle_s"), "per_length": per,
-        "segmentation": {**seg, "f1": round(f1(seg["tp"], seg["fp"], seg["fn"]), 4), "iou": 0.6,
+        "segmentation": {**seg, "f1": round(f1_score(seg["tp"], seg["fp"], seg["fn"]), 4), "iou": 0.6,
                          "min_visible_fraction": 0.5},
         "plan_ms": {"median": round(float(np.median(plan_ms)), 1), "p95": round(float(np.percentile(plan_ms, 95)), 1),
                     "frames": len(plan_ms), "loop_median": total["plan_ms_median"]},

@@ -110,8 +110,9 @@ def run(out: str | Path, model: str | Path | None = None, variant: str | None = 
     ``segmenter`` (anything with ``segment(frame) -> Instances`` in the 12 model classes) replaces the model's
     MaskNetSegmenter: other backends, or an oracle in the tests. ``conf``: lowest score kept (default ``AP_CONF``,
     all detections as COCO scores them; None keeps the model's own threshold, as `analyze` runs it)."""
+    from cellsight.core.classes import HDD_PARTS
     from cellsight.core.frame import load_frame
-    from cellsight.segment.data import HDD_PARTS, load_sample
+    from cellsight.io.labelled import load_sample
     from cellsight.segment.masknet.infer import MaskNetSegmenter
     from cellsight.segment.metrics import coco_mask_map, draw_pr_curves, pr_curve
 

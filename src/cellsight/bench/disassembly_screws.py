@@ -11,8 +11,6 @@ threshold with one-to-one matching at IoU 0.5. GT: screws with at least 30 % of 
 
 from __future__ import annotations
 
-import contextlib
-import io
 import platform
 import time
 from collections.abc import Callable, Iterable
@@ -24,16 +22,17 @@ import cv2
 import numpy as np
 
 from cellsight.cells.disassembly.screw_centers import decode, get_center_model
-from cellsight.cells.disassembly.screw_data import SCREW_STAGES, load_top, work_distance_m
 from cellsight.cells.disassembly.screws import (
     MODEL_DIR,
     ScrewConfig,
     Screws,
     center_output,
-    circle_iou,
     detect_screws,
     radius_range,
+    work_distance_m,
 )
+from cellsight.segment.metrics import circle_ap50, circle_precision_recall
+from cellsight.sim.screw_data import SCREW_STAGES, load_top
 
 EVAL_SEED = 340_000  # fresh: 330_000 was looked at while fixing the scale hypotheses
 FULL = "all candidates (hough + blobs + heatmap) + cnn ensemble (ours)"
@@ -42,57 +41,12 @@ FULL = "all candidates (hough + blobs + heatmap) + cnn ensemble (ours)"
 BASELINE_DIR = MODEL_DIR.parent / "screws_baseline"
 
 
-def coco_ap50(gts: list[np.ndarray], dets: list[Screws]) -> float:
-    """COCO AP at IoU 0.5 (pycocotools) over images; gts are (N, 3) u, v, r."""
-    from pycocotools.coco import COCO
-    from pycocotools.cocoeval import COCOeval
-
-    images, anns, res = [], [], []
-    for i, (g, d) in enumerate(zip(gts, dets)):
-        images.append({"id": i, "width": 2000, "height": 2000})
-        for u, v, r in g:
-            anns.append({"id": len(anns) + 1, "image_id": i, "category_id": 1, "bbox": [u - r, v - r, 2 * r, 2 * r],
-                         "area": float(4 * r * r), "iscrowd": 0})
-        for (u, v), r, s in zip(d.centers_px, d.radii_px, d.scores):
-            res.append({"image_id": i, "category_id": 1, "bbox": [float(u - r), float(v - r), float(2 * r),
-                                                                   float(2 * r)], "score": float(s)})
-    if not anns:
-        return float("nan")
-    if not res:
-        return 0.0
-    with contextlib.redirect_stdout(io.StringIO()):
-        gt = COCO()
-        gt.dataset = {"images": images, "annotations": anns, "categories": [{"id": 1, "name": "screw"}]}
-        gt.createIndex()
-        dt = gt.loadRes(res)
-        ev = COCOeval(gt, dt, "bbox")
-        ev.params.maxDets = [1, 10, 300]
-        ev.params.areaRng = [[0, 1e10]] * 4
-        ev.evaluate()
-        ev.accumulate()
-        ev.summarize()
-    return float(ev.stats[1])
-
-
 def heatmap_detections(rgb: np.ndarray, K: Any, z_m: float | None, config: ScrewConfig) -> Screws:
     """The centre-heatmap network on its own: its peaks, radius and probability (no classifier, no other source)."""
     r = radius_range(K, z_m, config)
     heat = center_output(rgb, r, config)
     c = decode(heat[0], heat[1], rgb.shape[:2], 0.05) if heat is not None else np.zeros((0, 4))
     return Screws(c[:, :2].astype(np.float32), c[:, 2].astype(np.float32), c[:, 3].astype(np.float32))
-
-
-def precision_recall(gts: list[np.ndarray], dets: list[Screws], iou: float = 0.5) -> tuple[float, float, int, int, int]:
-    from scipy.optimize import linear_sum_assignment
-
-    tp = fp = fn = 0
-    for g, d in zip(gts, dets):
-        c = np.column_stack([d.centers_px, d.radii_px]) if len(d) else np.zeros((0, 3))
-        m = circle_iou(c, g) if len(c) and len(g) else np.zeros((len(c), len(g)))
-        r, k = linear_sum_assignment(-m) if m.size else (np.zeros(0, int), np.zeros(0, int))
-        hit = int((m[r, k] >= iou).sum()) if m.size else 0
-        tp, fp, fn = tp + hit, fp + len(c) - hit, fn + len(g) - hit
-    return tp / max(tp + fp, 1), tp / max(tp + fn, 1), tp, fp, fn
 
 
 def run(out: Path, n: int = 30, quick: bool = False,
@@ -132,8 +86,8 @@ def run(out: Path, n: int = 30, quick: bool = False,
                 kw2 = {"config": cfg, **kw}
                 dets.append(detect_screws(f.rgb, f.intrinsics, z_m=work_distance_m(f), **kw2))
             ms.append((time.perf_counter() - t0) * 1000)
-        p, r, tp, fp, fn = precision_recall(gts, dets)
-        table[name] = {"ap50": round(coco_ap50(gts, dets), 4), "precision": round(p, 4), "recall": round(r, 4),
+        p, r, tp, fp, fn = circle_precision_recall(gts, dets)
+        table[name] = {"ap50": round(circle_ap50(gts, dets), 4), "precision": round(p, 4), "recall": round(r, 4),
                        "tp": tp, "fp": fp, "fn": fn, "ms_median": round(float(np.median(ms)), 1)}
     # Speed at the issue's 1200 x 900 (one drive image resized, intrinsics scaled), median of 5 runs.
     f = data[0][0]

@@ -34,7 +34,7 @@ TARGETS = {"f1": 0.975, "map": 0.75, "fps_640": 10.0}
 
 def eval_frames(root: Path, pallets: int, seed: int = EVAL_SEED, layers: tuple[int, int] = EVAL_LAYERS,
                 scale: float = 0.5, progress: Callable | None = None) -> list[Path]:
-    from cellsight.segment.data import find_frames
+    from cellsight.io.labelled import find_frames
     from cellsight.train.masknet import simulate_pallets
 
     simulate_pallets(root, pallets, seed, scale=scale, layers=layers, progress=progress)
@@ -203,7 +203,7 @@ def run(model: Path | None = None, pallets: int = 20, extra_models: Sequence[Pat
         curves_pr.append(pr)
         curves_f1.append(f1c)
     if yolo:
-        from cellsight.bench.yolo_baseline import load_predictions
+        from cellsight.io.predictions import load_predictions
 
         preds = load_predictions(yolo)
         s, pr, f1c = score_model("yolo11n-seg", lambda f, d: preds[str(d)], frames, 0.25, progress)

@@ -19,11 +19,11 @@ EVAL_SEED = 920_000
 
 def run(n_per_cell: int = 5, tube_counts: tuple[int, ...] = (10, 20, 30, 40), progress: Any = None) -> dict[str, Any]:
     from cellsight.bench.sim import cpu_name
-    from cellsight.cells.tuberack.active import simulated_scan
     from cellsight.cells.tuberack.analyze import load_scan
     from cellsight.cells.tuberack.caps import extract_caps
     from cellsight.cells.tuberack.pipeline import estimate_occupancy
     from cellsight.core.rack import RackModel
+    from cellsight.hw.sim_scan import simulated_scan
     from cellsight.sim.scenes.tuberack import TubeRackConfig
 
     rack = RackModel.standard()

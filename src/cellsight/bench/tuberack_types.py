@@ -27,9 +27,9 @@ NEW = ("serum_red_16x100", "lithium_green_13x75")
 
 def _run_scan(out: Path, seed: int, index: int, names: tuple[str, ...], n: int, lib: Any
               ) -> tuple[dict, dict]:
-    from cellsight.cells.tuberack.active import simulated_scan
     from cellsight.cells.tuberack.analyze import analyze_scan
     from cellsight.core.rack import RackModel
+    from cellsight.hw.sim_scan import simulated_scan
     from cellsight.sim.scenes.tuberack import TubeRackConfig
 
     cfg = TubeRackConfig(tubes=(n, n), types=(len(names), len(names)), type_names=names)

@@ -35,7 +35,7 @@ from typing import Any
 import yaml
 
 from cellsight.core.errors import CellsightError, InputError, NoDataError
-from cellsight.core.instances import Instances
+from cellsight.io.predictions import Predictions, load_predictions
 
 BASELINE_VENV = ".venv-baseline"
 #: Points at another interpreter that has ultralytics (overrides the .venv-baseline lookup).
@@ -43,7 +43,6 @@ PYTHON_ENV_VAR = "CELLSIGHT_BASELINE_PYTHON"
 NOT_INSTALLED = "YOLO baseline not installed: run `make baseline-env`"
 WORKER = Path(__file__).with_name("_yolo_worker.py")
 REPO_ROOT = Path(__file__).resolve().parents[3]
-FORMAT = "cellsight-yolo-predictions-v1"  # = _yolo_worker.FORMAT
 #: MaskNet lite's input is 384 x 288 (config.py): the same long side for YOLO, whose input is square.
 IMGSZ = 384
 #: ultralytics' default batch size.
@@ -118,53 +117,6 @@ def train_yolo(yolo_data_dir: str | os.PathLike[str], out_dir: str | os.PathLike
     return json.loads((out / "worker_train.json").read_text())
 
 
-class Predictions(dict):
-    """Frame folder (resolved path, str) -> Instances; looking up an unresolved path works too."""
-
-    meta: dict[str, Any]
-
-    def __missing__(self, key: str) -> Instances:
-        k = str(Path(key).resolve())
-        if k != key and k in self:
-            return self[k]
-        raise InputError(f"no YOLO prediction for frame {key}: run `cellsight bench yolo-baseline` with "
-                         "--eval-data covering it")
-
-
-def parse_predictions(doc: dict[str, Any]) -> Predictions:
-    """The worker's predictions document -> Predictions (see ``_yolo_worker`` for the format)."""
-    if not isinstance(doc, dict) or doc.get("format") != FORMAT or not isinstance(doc.get("frames"), list):
-        raise InputError(f"not a YOLO predictions file (expected format {FORMAT!r})")
-    out = Predictions()
-    out.meta = {k: v for k, v in doc.items() if k != "frames"}
-    for f in doc["frames"]:
-        try:
-            inst = Instances.from_json(f)
-            h, w = (int(v) for v in f["image_size"])
-            key = str(f["key"])
-        except (KeyError, TypeError, ValueError) as e:
-            raise InputError(f"YOLO predictions: bad frame entry ({e.__class__.__name__}: {e})") from None
-        if inst.masks is None or inst.masks.shape[1:] != (h, w):
-            raise InputError(f"YOLO predictions: frame {key} has no masks of its image size {h}x{w}")
-        out[key] = inst
-    return out
-
-
-def load_predictions(path: str | os.PathLike[str]) -> Predictions:
-    """Predictions from ``predictions.json``, or from a bench summary.json that names it."""
-    p = Path(path)
-    try:
-        doc = json.loads(p.read_text())
-    except (OSError, ValueError) as e:
-        raise InputError(f"{p}: cannot read YOLO predictions ({e.__class__.__name__})") from None
-    if isinstance(doc, dict) and doc.get("benchmark") == "yolo-baseline":
-        if doc.get("status") != "ok" or not doc.get("predictions"):
-            raise InputError(f"{p}: the YOLO baseline run holds no predictions (status {doc.get('status')!r})")
-        pred = Path(doc["predictions"])
-        return load_predictions(pred if pred.is_absolute() else p.parent / pred)
-    return parse_predictions(doc)
-
-
 def predict_yolo(weights: str | os.PathLike[str], frame_dirs: Sequence[str | os.PathLike[str]],
                  out_json: str | os.PathLike[str], imgsz: int = IMGSZ, conf: float = PREDICT_CONF,
                  threads: int = 0) -> Predictions:
@@ -189,8 +141,9 @@ def export_data(train_data: Sequence[Path], out: Path, preset_name: str = "palle
     """``cellsight export yolo`` of the training frames into ``out/yolo_data`` (images symlinked). With
     ``val_data`` (MaskNet's own validation pallets) those are exported to ``out/yolo_val`` and data.yaml's val
     points there; otherwise ``val_fraction`` of the training scenes are held out (scene-grouped, seeded)."""
+    from cellsight.core.classes import PRESETS
+    from cellsight.io.labelled import find_frames
     from cellsight.io.yolo import export_yolo
-    from cellsight.segment.data import PRESETS, find_frames
 
     preset = PRESETS[preset_name]
     tr = find_frames(train_data)
@@ -224,7 +177,7 @@ def run(train_data: Sequence[Path], minutes: float, out_dir: Path, eval_data: Se
     held-out pallets (``eval_pallets`` of seed 430000, rendered under ``out_dir/pallets`` or reused)."""
     from cellsight.bench.masknet import EVAL_LAYERS, EVAL_SEED, eval_frames, score_model
     from cellsight.bench.sim import cpu_name
-    from cellsight.segment.data import find_frames
+    from cellsight.io.labelled import find_frames
     from cellsight.segment.metrics import draw_f1_curves, draw_pr_curves
 
     say = log or (lambda _m: None)

@@ -36,8 +36,8 @@ def register_bench(bench_app: typer.Typer) -> None:
         Skips (exit 0, summary status "skipped") when the baseline venv is not installed."""
         from cellsight.bench.yolo_baseline import NOT_INSTALLED, run
         from cellsight.cli.common import write_json
+        from cellsight.core.classes import PRESETS
         from cellsight.core.errors import UsageError
-        from cellsight.segment.data import PRESETS
 
         if preset not in PRESETS:
             raise UsageError(f"--preset must be one of {', '.join(PRESETS)}, got {preset!r}")

@@ -82,10 +82,10 @@ def run(
                                   help="Segmentation backend: depth | masknet | masknet:MODEL_DIR."),
 ) -> None:
     """Empty simulated pallets: capture, plan, pick, platform, conveyor; log every pick and summarise."""
-    from cellsight.cells.depalletize.loop import LoopConfig, run_pallet, summarize
     from cellsight.cells.depalletize.pipeline import PlanConfig
     from cellsight.cli.sim import parse_range
     from cellsight.core.errors import InputError, UsageError
+    from cellsight.hw.sim_pallet import LoopConfig, run_pallet, summarize
     from cellsight.segment import get_segmenter
     from cellsight.sim.scenes.pallet import PalletConfig, make_pallet_scene
 

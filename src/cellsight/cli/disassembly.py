@@ -114,8 +114,7 @@ def screws(
     import cv2
     import numpy as np
 
-    from cellsight.cells.disassembly.screw_data import work_distance_m
-    from cellsight.cells.disassembly.screws import detect_screws
+    from cellsight.cells.disassembly.screws import detect_screws, work_distance_m
     from cellsight.core.frame import load_frame
 
     if sources not in ("all", "hough"):

@@ -23,8 +23,9 @@ _OVERWRITE = typer.Option(False, "--overwrite", help="Replace a previous export 
 
 
 def _frames(src: list[Path], preset: str):
+    from cellsight.core.classes import PRESETS
     from cellsight.core.errors import NoDataError, UsageError
-    from cellsight.segment.data import PRESETS, find_frames
+    from cellsight.io.labelled import find_frames
 
     if preset not in PRESETS:
         raise UsageError(f"--preset must be one of {', '.join(PRESETS)}, got {preset!r}")

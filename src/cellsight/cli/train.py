@@ -138,7 +138,7 @@ def masknet(
 ) -> None:
     """MaskNet instance segmentation (RGB + XYZ) on simulated camshaft pallets; lite trains in under an hour."""
     _need_torch()
-    from cellsight.segment.data import PRESETS
+    from cellsight.core.classes import PRESETS
     from cellsight.train.masknet import TRAIN_SEED, train
 
     if preset not in PRESETS:

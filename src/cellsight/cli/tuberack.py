@@ -124,9 +124,9 @@ def scan(
     planner: str = typer.Option("planned", "--planner", help="planned (few views, short tour) | raster (per slot)"),
 ) -> None:
     """Active scan: global view, occupancy, view planning, in-hand views; writes a scan folder + motion time."""
-    from cellsight.cells.tuberack.active import simulated_scan
     from cellsight.cli.sim import parse_range
     from cellsight.core.errors import UsageError
+    from cellsight.hw.sim_scan import simulated_scan
     from cellsight.sim.scenes.tuberack import TubeRackConfig
 
     if not sim:

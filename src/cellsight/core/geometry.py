@@ -38,6 +38,16 @@ def depth_to_points(depth_m: np.ndarray, K: CameraIntrinsics, mask: np.ndarray |
     return xyz[valid]
 
 
+def xyz_map(depth_m: np.ndarray, intrinsics: CameraIntrinsics) -> np.ndarray:
+    """(H, W, 3) float32 camera-frame XYZ (metres, OpenCV frame) aligned with the image pixels.
+
+    Invalid depth (NaN or <= 0) gives (0, 0, 0); a real point always has Z > 0, so ``xyz[..., 2] > 0`` is the
+    validity mask.
+    """
+    xyz = backproject_depth(depth_m, intrinsics)
+    return np.nan_to_num(xyz, nan=0.0, posinf=0.0, neginf=0.0)
+
+
 def project_points(points: np.ndarray, K: CameraIntrinsics) -> tuple[np.ndarray, np.ndarray]:
     """Project (N, 3) camera-frame points: returns uv (N, 2) float64 pixels and z (N,); z <= 0 gives NaN uv."""
     P = np.asarray(points, dtype=float).reshape(-1, 3)

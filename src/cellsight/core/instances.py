@@ -96,7 +96,7 @@ class Instances:
 
     def to_json(self) -> dict[str, Any]:
         """JSON-ready dict; masks as COCO RLE."""
-        from cellsight.io.rle import encode_masks
+        from cellsight.core.rle import encode_masks
 
         out: dict[str, Any] = {
             "boxes_xyxy": self.boxes_xyxy.round(2).tolist(),
@@ -111,7 +111,7 @@ class Instances:
 
     @classmethod
     def from_json(cls, d: dict[str, Any]) -> Instances:
-        from cellsight.io.rle import decode_masks
+        from cellsight.core.rle import decode_masks
 
         masks = None
         if "masks_rle" in d:

@@ -1,5 +1,5 @@
 """The simulator behind the hardware interfaces: a rack world whose tubes move when the simulated arm moves them,
-a camera that renders it, and an arm with the xArm Lite 6 motion-time model (``cellsight.sim.robot``).
+a camera that renders it, and an arm with the xArm Lite 6 motion-time model (``cellsight.hw.motion``).
 
 ``SimRackWorld`` holds the rack, the table, the lights and one tube per occupied slot. Tubes that are not moved keep
 their exact pose; a placed tube draws a new lean from a stream seeded by (seed, move number, slot), so a resumed
@@ -30,8 +30,8 @@ from cellsight.core.frame import RGBDFrame
 from cellsight.core.rack import RackModel
 from cellsight.core.transforms import make_transform
 from cellsight.hw.base import HardwareError, RackPlacement, Slot, distance_m
+from cellsight.hw.motion import MotionModel
 from cellsight.hw.state import RackState
-from cellsight.sim.robot import MotionModel
 from cellsight.sim.scene import Body, Scene, View
 from cellsight.sim.sensors import StereoSensor
 

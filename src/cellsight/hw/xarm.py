@@ -24,7 +24,7 @@ from cellsight.hw.base import (
     pose_from_xyzrpy,
     xyzrpy_from_pose,
 )
-from cellsight.sim.robot import MotionModel
+from cellsight.hw.motion import MotionModel
 
 
 def import_xarm_api() -> Any:

@@ -24,9 +24,10 @@ from typing import Any
 import cv2
 import numpy as np
 
+from cellsight.core.classes import ClassPreset
 from cellsight.core.errors import InputError, NoDataError, UsageError
-from cellsight.io.rle import encode_mask
-from cellsight.segment.data import MIN_PIXELS, ClassPreset, load_sample
+from cellsight.core.rle import encode_mask
+from cellsight.io.labelled import MIN_PIXELS, load_sample
 
 SPLITS = ("train", "val")
 #: What an export writes at the top of ``out``; only these are removed by ``overwrite``.

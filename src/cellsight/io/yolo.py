@@ -21,9 +21,10 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from cellsight.core.classes import ClassPreset
 from cellsight.core.errors import NoDataError
 from cellsight.io.coco import SPLITS, ExportSummary, frame_names, mask_polygons, place_image, prepare_out, split_frames
-from cellsight.segment.data import MIN_PIXELS, ClassPreset, load_sample
+from cellsight.io.labelled import MIN_PIXELS, load_sample
 
 
 def merge_polygons(polys: Sequence[np.ndarray]) -> np.ndarray:

@@ -16,57 +16,27 @@ from __future__ import annotations
 
 import os
 from collections.abc import Iterable, Mapping
-from dataclasses import dataclass
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from cellsight.core.camera import CameraIntrinsics
 from cellsight.core.errors import InputError
-from cellsight.core.frame import load_frame
-from cellsight.core.geometry import backproject_depth
-from cellsight.core.instances import masks_to_boxes
-from cellsight.sim.scenes.hdd_parts import PART_CLASSES
+from cellsight.io.labelled import (
+    MIN_PIXELS,
+    InstanceTarget,
+    LabelledFrame,
+    load_labelled,
+    to_target,
+)
 
 #: Scale (metres) that normalise_xyz divides by: a pallet layer spans about +-0.5 m around its median point and a
 #: drive +-0.1 m, so values stay within a few units for both without per-image statistics beyond the median.
 XYZ_SCALE_M = 0.25
-#: Instances with fewer visible pixels (at the frame's own resolution) are not targets: slivers of shafts under
-#: their neighbours that no annotator would outline.
-MIN_PIXELS = 50
 #: The paper's augmentations (MaskNet section): flip probability, colour jitter range, depth noise on Z.
 FLIP_P = 0.5
 JITTER = 0.15
 DEPTH_NOISE_M = 0.01
-
-
-@dataclass(frozen=True)
-class ClassPreset:
-    """Named class set: ``class_map`` sim class id -> model class index (0-based, contiguous); ``names`` by index."""
-
-    name: str
-    class_map: Mapping[int, int]
-    names: tuple[str, ...]
-
-
-PALLET_CLASSES = {3: 0}
-PALLET_NAMES = ("camshaft",)
-HDD_PART_CLASSES = {cid: i for i, cid in enumerate(sorted(PART_CLASSES))}
-HDD_PART_NAMES = tuple(PART_CLASSES[cid] for cid in sorted(PART_CLASSES))
-PALLET = ClassPreset("pallet", PALLET_CLASSES, PALLET_NAMES)
-HDD_PARTS = ClassPreset("hdd-parts", HDD_PART_CLASSES, HDD_PART_NAMES)
-PRESETS = {p.name: p for p in (PALLET, HDD_PARTS)}
-
-
-def xyz_map(depth_m: np.ndarray, intrinsics: CameraIntrinsics) -> np.ndarray:
-    """(H, W, 3) float32 camera-frame XYZ (metres, OpenCV frame) aligned with the image pixels.
-
-    Invalid depth (NaN or <= 0) gives (0, 0, 0); a real point always has Z > 0, so ``xyz[..., 2] > 0`` is the
-    validity mask.
-    """
-    xyz = backproject_depth(depth_m, intrinsics)
-    return np.nan_to_num(xyz, nan=0.0, posinf=0.0, neginf=0.0)
 
 
 def normalise_xyz(xyz: np.ndarray, scale_m: float = XYZ_SCALE_M) -> np.ndarray:
@@ -83,140 +53,6 @@ def normalise_xyz(xyz: np.ndarray, scale_m: float = XYZ_SCALE_M) -> np.ndarray:
     out = (xyz - centre) * np.float32(1.0 / scale_m)
     out *= valid[..., None]
     return out
-
-
-@dataclass
-class InstanceTarget:
-    """One training sample. rgb (H, W, 3) uint8; xyz (H, W, 3) float32 (metres from xyz_map, or normalise_xyz
-    output; invalid = 0); valid (H, W) bool depth validity; masks (N, H, W) bool; class_ids (N,) int64 model
-    classes; boxes_xyxy (N, 4) float32 pixels (x2 = last column + 1); instance_ids (N,) int64 ids in
-    instances.png (zeros if not given); source: the frame folder."""
-
-    rgb: np.ndarray
-    xyz: np.ndarray
-    masks: np.ndarray
-    class_ids: np.ndarray
-    boxes_xyxy: np.ndarray
-    source: Path
-    valid: np.ndarray | None = None
-    instance_ids: np.ndarray | None = None
-
-    def __post_init__(self) -> None:
-        h, w = self.rgb.shape[:2]
-        if self.rgb.dtype != np.uint8 or self.rgb.shape != (h, w, 3):
-            raise InputError(f"{self.source}: rgb must be (H, W, 3) uint8, got {self.rgb.shape} {self.rgb.dtype}")
-        if self.xyz.shape != (h, w, 3):
-            raise InputError(f"{self.source}: xyz is {self.xyz.shape}, expected {(h, w, 3)}")
-        self.xyz = self.xyz.astype(np.float32, copy=False)
-        self.masks = np.asarray(self.masks, bool).reshape(-1, h, w)
-        n = len(self.masks)
-        self.class_ids = np.asarray(self.class_ids, np.int64).reshape(n)
-        self.boxes_xyxy = np.asarray(self.boxes_xyxy, np.float32).reshape(n, 4)
-        ids = np.zeros(n, np.int64) if self.instance_ids is None else self.instance_ids
-        self.instance_ids = np.asarray(ids, np.int64).reshape(n)
-        if self.valid is None:
-            self.valid = self.xyz[..., 2] != 0
-        if self.valid.shape != (h, w):
-            raise InputError(f"{self.source}: valid is {self.valid.shape}, expected {(h, w)}")
-
-    def __len__(self) -> int:
-        return len(self.masks)
-
-    @property
-    def size(self) -> tuple[int, int]:
-        """(W, H)."""
-        return self.rgb.shape[1], self.rgb.shape[0]
-
-
-def is_frame_folder(path: Path) -> bool:
-    """True for a folder with camera.json, instances.png and classes.png."""
-    return all((path / f).is_file() for f in ("camera.json", "instances.png", "classes.png"))
-
-
-def find_frames(roots: str | os.PathLike[str] | Iterable[str | os.PathLike[str]]) -> list[Path]:
-    """Every labelled frame folder at or under ``roots``, sorted by path, each once. A missing root is an InputError;
-    a root without frames contributes nothing (the caller decides whether an empty result is an error)."""
-    if isinstance(roots, str | os.PathLike):
-        roots = [roots]
-    found: set[Path] = set()
-    for r in roots:
-        root = Path(r)
-        if not root.exists():
-            raise InputError(f"{root}: no such folder")
-        if not root.is_dir():
-            raise InputError(f"{root}: expected a folder of frame folders")
-        for dirpath, dirnames, _ in os.walk(root):
-            dirnames.sort()
-            p = Path(dirpath)
-            if is_frame_folder(p):
-                found.add(p)
-    return sorted(found)
-
-
-def _read_label_png(path: Path, shape: tuple[int, int]) -> np.ndarray:
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if img is None:
-        raise InputError(f"{path}: not a readable PNG")
-    if img.ndim != 2 or img.dtype not in (np.uint8, np.uint16):
-        raise InputError(f"{path}: expected a single-channel 8/16-bit label image, got {img.shape} {img.dtype}")
-    if img.shape != shape:
-        raise InputError(f"{path} is {img.shape[1]}x{img.shape[0]} but camera.json says {shape[1]}x{shape[0]}")
-    return img
-
-
-@dataclass
-class _Labelled:
-    """A decoded frame before resizing: the label image stands in for N masks (cheap to cache and resize)."""
-
-    rgb: np.ndarray
-    xyz: np.ndarray
-    labels: np.ndarray  # (H, W) uint16 instance ids, non-target ids already 0
-    instance_ids: np.ndarray
-    class_ids: np.ndarray
-    source: Path
-
-
-def _load_labelled(frame_dir: Path, class_map: Mapping[int, int], min_pixels: int) -> _Labelled:
-    frame = load_frame(frame_dir)
-    if frame.rgb is None:
-        raise InputError(f"{frame_dir}: training frames need rgb.png")
-    shape = frame.shape
-    inst = _read_label_png(frame_dir / "instances.png", shape).astype(np.int64)
-    cls = _read_label_png(frame_dir / "classes.png", shape).astype(np.int64)
-    # Majority class per instance from one joint histogram over (instance, class) pairs.
-    fg = inst > 0
-    pairs, counts = np.unique(inst[fg] * 65536 + cls[fg], return_counts=True)
-    ids_all, cls_all = pairs // 65536, pairs % 65536
-    keep_ids, keep_cls = [], []
-    for iid in np.unique(ids_all):
-        sel = ids_all == iid
-        c = int(cls_all[sel][np.argmax(counts[sel])])
-        if c in class_map and counts[sel].sum() >= min_pixels:
-            keep_ids.append(int(iid))
-            keep_cls.append(int(class_map[c]))
-    ids = np.asarray(keep_ids, np.int64)
-    labels = np.where(np.isin(inst, ids), inst, 0).astype(np.uint16)
-    xyz = np.zeros((*shape, 3), np.float32) if frame.depth_m is None else xyz_map(frame.depth_m, frame.intrinsics)
-    return _Labelled(frame.rgb, xyz, labels, ids,
-                     np.asarray(keep_cls, np.int64), frame_dir)
-
-
-def _target(d: _Labelled, rgb: np.ndarray, xyz: np.ndarray, labels: np.ndarray, valid: np.ndarray) -> InstanceTarget:
-    masks = labels[None] == d.instance_ids[:, None, None].astype(labels.dtype)
-    keep = masks.any(axis=(1, 2))  # resizing can drop an instance entirely
-    masks = masks[keep]
-    return InstanceTarget(rgb, xyz, masks, d.class_ids[keep], masks_to_boxes(masks), d.source, valid,
-                          d.instance_ids[keep])
-
-
-def load_sample(frame_dir: str | os.PathLike[str], class_map: Mapping[int, int],
-                min_pixels: int = MIN_PIXELS) -> InstanceTarget:
-    """A labelled frame at its own resolution: xyz in metres (xyz_map), one mask per instance whose majority class
-    (in classes.png) is a key of ``class_map`` and that has >= ``min_pixels`` pixels; class_ids are the mapped
-    model classes; instances are in instance-id order. rgb.png is required; a frame without depth.png (the HDD
-    scenes' RGB-only top camera) gets xyz = 0 and valid = False everywhere."""
-    d = _load_labelled(Path(frame_dir), class_map, min_pixels)
-    return _target(d, d.rgb, d.xyz, d.labels, d.xyz[..., 2] > 0)
 
 
 def jitter_colour(rgb: np.ndarray, brightness: float, contrast: float, saturation: float) -> np.ndarray:
@@ -258,7 +94,7 @@ class InstanceDataset:
         self.size = None if size is None else (int(size[0]), int(size[1]))
         self.augment, self.seed, self.min_pixels = augment, seed, min_pixels
         self.normalise, self.cache = normalise, cache
-        self._cache: dict[int, _Labelled] = {}
+        self._cache: dict[int, LabelledFrame] = {}
 
     def __len__(self) -> int:
         return len(self.frames)
@@ -266,10 +102,10 @@ class InstanceDataset:
     def __getitem__(self, index: int) -> InstanceTarget:
         return self.sample(index, 0)
 
-    def _decoded(self, index: int) -> _Labelled:
+    def _decoded(self, index: int) -> LabelledFrame:
         if index in self._cache:
             return self._cache[index]
-        d = _load_labelled(self.frames[index], self.class_map, self.min_pixels)
+        d = load_labelled(self.frames[index], self.class_map, self.min_pixels)
         if self.cache:
             self._cache[index] = d
         return d
@@ -300,5 +136,5 @@ class InstanceDataset:
             xyz[..., 2] = np.where(valid, np.maximum(xyz[..., 2] + noise, 1e-4), 0.0)
         if self.normalise:
             xyz = normalise_xyz(xyz)
-        return _target(d, np.ascontiguousarray(rgb), np.ascontiguousarray(xyz, dtype=np.float32),
+        return to_target(d, np.ascontiguousarray(rgb), np.ascontiguousarray(xyz, dtype=np.float32),
                        np.ascontiguousarray(labels), np.ascontiguousarray(valid))

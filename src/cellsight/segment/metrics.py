@@ -344,3 +344,105 @@ def draw_f1_curves(path: str | Path, curves: Sequence[F1Curve], title: str = "F1
     """PNG of F1 against the confidence threshold, legend "name F1=0.xxx@0.yy" (best point)."""
     series = [(f"{c.name} F1={c.best[1]:.3f}@{c.best[0]:.2f}", c.confidence, c.f1) for c in curves]
     return _write(path, _plot(series, "confidence", "F1", title))
+
+
+# Matching against a label image and circle detections (the pallet and screw benchmarks, and training validation).
+
+
+def match_label_image(masks: np.ndarray, instance_ids: np.ndarray, visible: dict[int, float], iou: float = 0.6,
+                    min_visible: float = 0.5) -> dict[str, Any]:
+    """Greedy one-to-one matching of predicted ``masks`` (N, H, W) to the ground-truth label image.
+
+    Ground truth counted: shafts with visible fraction >= ``min_visible`` (``visible`` maps id -> fraction). A
+    prediction whose best ground truth is a less visible shaft is ignored (neither TP nor FP)."""
+    pairs = []
+    for k, m in enumerate(masks):
+        vals, cnt = np.unique(instance_ids[m], return_counts=True)
+        for v, n in zip(vals, cnt):
+            if int(v) in visible:
+                union = int(m.sum()) + int((instance_ids == v).sum()) - int(n)
+                pairs.append((n / union, k, int(v)))
+    pairs.sort(reverse=True)
+    used_p, used_g, tp, ignored = set(), set(), 0, 0
+    for q, k, v in pairs:
+        if q < iou or k in used_p or v in used_g:
+            continue
+        used_p.add(k)
+        used_g.add(v)
+        if visible[v] >= min_visible:
+            tp += 1
+        else:
+            ignored += 1
+    for k in set(range(len(masks))) - used_p:  # unmatched predictions over a barely visible shaft are ignored
+        vals, cnt = np.unique(instance_ids[masks[k]], return_counts=True)
+        best = int(vals[np.argmax(cnt)])
+        if best in visible and visible[best] < min_visible:
+            ignored += 1
+    n_gt = sum(1 for f in visible.values() if f >= min_visible)
+    fp = len(masks) - tp - ignored
+    return {"tp": tp, "fp": fp, "fn": n_gt - tp, "ignored": ignored}
+
+
+def f1_score(tp: int, fp: int, fn: int) -> float:
+    """F1 from counts; 1.0 when there is nothing to find and nothing was found."""
+    return 2 * tp / (2 * tp + fp + fn) if tp + fp + fn else 1.0
+
+
+def circle_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """IoU of the circles' bounding boxes, (len(a), len(b))."""
+    if len(a) == 0 or len(b) == 0:
+        return np.zeros((len(a), len(b)))
+    la, lb = a[:, None, :2] - a[:, None, 2:3], b[None, :, :2] - b[None, :, 2:3]
+    ha, hb = a[:, None, :2] + a[:, None, 2:3], b[None, :, :2] + b[None, :, 2:3]
+    wh = np.clip(np.minimum(ha, hb) - np.maximum(la, lb), 0, None)
+    inter = wh[..., 0] * wh[..., 1]
+    area_a, area_b = (2 * a[:, 2]) ** 2, (2 * b[:, 2]) ** 2
+    return inter / (area_a[:, None] + area_b[None] - inter)
+
+
+def circle_ap50(gts: Sequence[np.ndarray], dets: Sequence[Any]) -> float:
+    """COCO AP at IoU 0.5 (pycocotools, on the circles' boxes) over images; gts are (N, 3) u, v, r; each det has
+    ``centers_px`` (N, 2), ``radii_px`` (N,) and ``scores`` (N,) (the screw detector's result)."""
+    from pycocotools.coco import COCO
+    from pycocotools.cocoeval import COCOeval
+
+    images, anns, res = [], [], []
+    for i, (g, d) in enumerate(zip(gts, dets)):
+        images.append({"id": i, "width": 2000, "height": 2000})
+        for u, v, r in g:
+            anns.append({"id": len(anns) + 1, "image_id": i, "category_id": 1, "bbox": [u - r, v - r, 2 * r, 2 * r],
+                         "area": float(4 * r * r), "iscrowd": 0})
+        for (u, v), r, s in zip(d.centers_px, d.radii_px, d.scores):
+            res.append({"image_id": i, "category_id": 1, "bbox": [float(u - r), float(v - r), float(2 * r),
+                                                                   float(2 * r)], "score": float(s)})
+    if not anns:
+        return float("nan")
+    if not res:
+        return 0.0
+    with contextlib.redirect_stdout(io.StringIO()):
+        gt = COCO()
+        gt.dataset = {"images": images, "annotations": anns, "categories": [{"id": 1, "name": "screw"}]}
+        gt.createIndex()
+        dt = gt.loadRes(res)
+        ev = COCOeval(gt, dt, "bbox")
+        ev.params.maxDets = [1, 10, 300]
+        ev.params.areaRng = [[0, 1e10]] * 4
+        ev.evaluate()
+        ev.accumulate()
+        ev.summarize()
+    return float(ev.stats[1])
+
+
+def circle_precision_recall(gts: Sequence[np.ndarray], dets: Sequence[Any], iou: float = 0.5
+                            ) -> tuple[float, float, int, int, int]:
+    """Precision, recall, tp, fp, fn of one-to-one (Hungarian) circle matches at box IoU >= ``iou``."""
+    from scipy.optimize import linear_sum_assignment
+
+    tp = fp = fn = 0
+    for g, d in zip(gts, dets):
+        c = np.column_stack([d.centers_px, d.radii_px]) if len(d) else np.zeros((0, 3))
+        m = circle_iou(c, g) if len(c) and len(g) else np.zeros((len(c), len(g)))
+        r, k = linear_sum_assignment(-m) if m.size else (np.zeros(0, int), np.zeros(0, int))
+        hit = int((m[r, k] >= iou).sum()) if m.size else 0
+        tp, fp, fn = tp + hit, fp + len(c) - hit, fn + len(g) - hit
+    return tp / max(tp + fp, 1), tp / max(tp + fn, 1), tp, fp, fn

@@ -19,8 +19,10 @@ from typing import Any
 
 import numpy as np
 
+from cellsight.core.classes import PALLET, ClassPreset
 from cellsight.core.errors import InputError, UsageError
-from cellsight.segment.data import PALLET, ClassPreset, InstanceDataset, InstanceTarget, find_frames
+from cellsight.io.labelled import InstanceTarget, find_frames
+from cellsight.segment.data import InstanceDataset
 from cellsight.segment.masknet.config import MaskNetConfig, get_config
 
 TRAIN_SEED, VAL_SEED = 410_000, 420_000
@@ -163,10 +165,10 @@ def train(out_dir: str | Path, config: str | MaskNetConfig = "lite", n_train: in
     used; the optimiser and the learning-rate schedule start afresh)."""
     import torch
 
-    from cellsight.bench.depalletize import f1 as f1_score
     from cellsight.segment.masknet.infer import DecodeConfig
     from cellsight.segment.masknet.loss import masknet_loss
     from cellsight.segment.masknet.model import build_masknet, count_parameters
+    from cellsight.segment.metrics import f1_score
 
     cfg = get_config(config) if isinstance(config, str) else config
     init_state = None
@@ -308,7 +310,7 @@ def _load_checkpoint(path: Path) -> dict[str, Any]:
 
 
 def _validate(model: Any, va: InstanceDataset, cfg: MaskNetConfig, dc: Any, f1_score: Callable) -> dict[str, float]:
-    from cellsight.bench.depalletize import match_instances
+    from cellsight.segment.metrics import match_label_image
 
     tp = fp = fn = 0
     ious = []
@@ -321,7 +323,7 @@ def _validate(model: Any, va: InstanceDataset, cfg: MaskNetConfig, dc: Any, f1_s
             labels[m] = iid
         if vis is None:
             vis = {int(k): 1.0 for k in s.instance_ids}
-        r = match_instances(pred.masks, labels, vis)
+        r = match_label_image(pred.masks, labels, vis)
         tp, fp, fn = tp + r["tp"], fp + r["fp"], fn + r["fn"]
         for m, iid in zip(s.masks, s.instance_ids):  # mask quality: best IoU of each counted shaft
             if vis.get(int(iid), 0.0) >= MIN_VISIBLE:

@@ -23,8 +23,9 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
+from cellsight.core.classes import HDD_PARTS
 from cellsight.core.errors import UsageError
-from cellsight.segment.data import HDD_PARTS, find_frames
+from cellsight.io.labelled import find_frames
 from cellsight.segment.masknet.config import MaskNetConfig, get_config
 from cellsight.sim.scenes.hdd_parts import BRAND_NAMES
 

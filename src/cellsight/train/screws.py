@@ -19,8 +19,8 @@ from typing import Any
 import numpy as np
 
 from cellsight.cells.disassembly.screw_centers import R_REF
-from cellsight.cells.disassembly.screw_data import labelled_candidates
 from cellsight.cells.disassembly.screws import CROP, CROP_SCALE, normalise_crops
+from cellsight.sim.screw_data import labelled_candidates
 
 TRAIN_SEED, VAL_SEED = 310_000, 320_000
 #: Stages with screws or screw-like artefacts, weighted toward the screw stages.
@@ -82,8 +82,8 @@ def center_targets(scene: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, flo
     log radius in cells at each centre (NaN elsewhere), loss weight (0 around heads less than 30 % visible: neither
     screw nor background), GT (N, 3) in input pixels, and the scale."""
     from cellsight.cells.disassembly.screw_centers import STRIDE, input_scale, net_input, to_cell
-    from cellsight.cells.disassembly.screw_data import gt_screws_px, load_top, work_distance_m
-    from cellsight.cells.disassembly.screws import ScrewConfig, radius_range
+    from cellsight.cells.disassembly.screws import ScrewConfig, radius_range, work_distance_m
+    from cellsight.sim.screw_data import gt_screws_px, load_top
 
     f, gt, vis = load_top(scene)
     s = input_scale(radius_range(f.intrinsics, work_distance_m(f), ScrewConfig()))
@@ -253,9 +253,9 @@ def choose_center_weight(model_dir: Path, scenes: list[Path], weights: tuple[flo
                          grid: tuple[float, ...] = (0.5, 0.6, 0.7, 0.8, 0.9)) -> tuple[float, dict[str, float]]:
     """The heatmap's share of the final score: the one with the best detector AP@0.5 on the validation drives
     (ties go to the smaller share; the classifier keeps at least 0.1 of the vote)."""
-    from cellsight.bench.disassembly_screws import coco_ap50
-    from cellsight.cells.disassembly.screw_data import load_top, work_distance_m
-    from cellsight.cells.disassembly.screws import ScrewConfig, detect_screws
+    from cellsight.cells.disassembly.screws import ScrewConfig, detect_screws, work_distance_m
+    from cellsight.segment.metrics import circle_ap50
+    from cellsight.sim.screw_data import load_top
 
     data = [load_top(p) for p in scenes]
     gts = [g for _, _, g in data]
@@ -263,7 +263,7 @@ def choose_center_weight(model_dir: Path, scenes: list[Path], weights: tuple[flo
     for w in grid:
         cfg = ScrewConfig(model_dir=model_dir, weights=weights, center_weight=w)
         dets = [detect_screws(f.rgb, f.intrinsics, z_m=work_distance_m(f), config=cfg) for f, _, _ in data]
-        aps[f"{w:g}"] = round(coco_ap50(gts, dets), 4)
+        aps[f"{w:g}"] = round(circle_ap50(gts, dets), 4)
     best = max(grid, key=lambda w: (aps[f"{w:g}"], -w))
     return float(best), aps
 

@@ -16,11 +16,11 @@ from cellsight.bench.disassembly_parts import eval_scene_config, resolve_model  
 from cellsight.bench.disassembly_parts import run as run_bench  # noqa: E402
 from cellsight.cells.disassembly.parts import load_parts_model  # noqa: E402
 from cellsight.cells.disassembly.predicates import FORMAT, AnalyzeConfig, analyze, load_scene  # noqa: E402
+from cellsight.core.classes import PART_CLASSES  # noqa: E402
 from cellsight.core.errors import InputError, UsageError  # noqa: E402
-from cellsight.io.rle import decode_mask  # noqa: E402
+from cellsight.core.rle import decode_mask  # noqa: E402
 from cellsight.segment.masknet.config import get_config  # noqa: E402
 from cellsight.sim.scenes.hdd import HddConfig, make_hdd_scene, write_hdd_scene  # noqa: E402
-from cellsight.sim.scenes.hdd_parts import PART_CLASSES  # noqa: E402
 from cellsight.train import parts as tp  # noqa: E402
 
 TINY = get_config("lite").with_(dim=32, depth=2, heads=2, taps=(1, 2), urd_channels=4, widths=(8, 16, 16, 32),
@@ -143,7 +143,7 @@ class FrameOracle:
 
     def segment(self, frame):
         from cellsight.core.instances import Instances, masks_to_boxes
-        from cellsight.segment.data import load_sample
+        from cellsight.io.labelled import load_sample
 
         s = load_sample(self.frame_dir, tp.HDD_PARTS.class_map)
         return Instances(masks_to_boxes(s.masks), masks=s.masks, scores=np.ones(len(s), np.float32),
@@ -209,8 +209,9 @@ class Oracle:
         self.root, self.view, self.drop = root, view, drop_class
 
     def segment(self, frame):
+        from cellsight.core.classes import HDD_PARTS
         from cellsight.core.instances import Instances, masks_to_boxes
-        from cellsight.segment.data import HDD_PARTS, load_sample
+        from cellsight.io.labelled import load_sample
 
         s = load_sample(self.root / "scenes" / f"drive_{frame.meta['scene_index']:05d}" / self.view,
                         HDD_PARTS.class_map)

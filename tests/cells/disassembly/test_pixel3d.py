@@ -13,10 +13,10 @@ from cellsight.cells.disassembly.pixel3d import (
     visible_points,
 )
 from cellsight.core.camera import CameraIntrinsics
+from cellsight.core.classes import SCREW_CLASS
 from cellsight.core.errors import NoDataError
 from cellsight.core.frame import RGBDFrame
 from cellsight.core.geometry import transform_points
-from cellsight.sim.scenes.hdd_parts import SCREW_CLASS
 
 
 def depth_gt_m(scene) -> np.ndarray:

@@ -12,7 +12,7 @@ from cellsight.bench.disassembly_gaps import match_gaps
 from cellsight.cells.disassembly.predicates import FORMAT, AnalyzeConfig, analyze, load_scene
 from cellsight.core.errors import InputError
 from cellsight.core.geometry import transform_points
-from cellsight.io.rle import decode_mask
+from cellsight.core.rle import decode_mask
 
 
 @pytest.fixture(scope="module")

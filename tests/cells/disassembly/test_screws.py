@@ -7,12 +7,14 @@ import cv2
 import numpy as np
 import pytest
 
-from cellsight.bench.disassembly_screws import EVAL_SEED, coco_ap50, precision_recall
+from cellsight.bench.disassembly_screws import EVAL_SEED
 from cellsight.cells.disassembly import screws as S
-from cellsight.cells.disassembly.screw_data import load_top, work_distance_m
+from cellsight.cells.disassembly.screws import work_distance_m
 from cellsight.core.camera import CameraIntrinsics
 from cellsight.core.errors import InputError
+from cellsight.segment.metrics import circle_ap50, circle_precision_recall
 from cellsight.sim.scenes.hdd import HddConfig, write_hdd_scene
+from cellsight.sim.screw_data import load_top
 
 MODELS = (S.MODEL_DIR / "screw_cnn_a.onnx").is_file() and (S.MODEL_DIR / "screw_cnn_b.onnx").is_file()
 
@@ -83,12 +85,12 @@ def test_preprocess_rejects_bad_images():
 def test_coco_ap_and_precision_recall_exact():
     gts = [np.array([[10.0, 10.0, 5.0], [50.0, 50.0, 6.0]])]
     perfect = [S.Screws(gts[0][:, :2].astype(np.float32), gts[0][:, 2].astype(np.float32), np.array([0.9, 0.8]))]
-    assert coco_ap50(gts, perfect) == pytest.approx(1.0)
+    assert circle_ap50(gts, perfect) == pytest.approx(1.0)
     half = [S.Screws(gts[0][:1, :2].astype(np.float32), gts[0][:1, 2].astype(np.float32), np.array([0.9]))]
-    p, r, tp, fp, fn = precision_recall(gts, half)
+    p, r, tp, fp, fn = circle_precision_recall(gts, half)
     assert (p, r, tp, fp, fn) == (1.0, 0.5, 1, 0, 1)
     empty = [S.Screws(np.zeros((0, 2), np.float32), np.zeros(0, np.float32), np.zeros(0, np.float32))]
-    assert coco_ap50(gts, empty) == 0.0
+    assert circle_ap50(gts, empty) == 0.0
 
 
 @pytest.fixture(scope="module")
@@ -105,13 +107,13 @@ def test_shipped_detector_finds_screws_on_unseen_drives(held_out):
         f, _, g = load_top(p)
         gts.append(g)
         dets.append(S.detect_screws(f.rgb, f.intrinsics, z_m=work_distance_m(f)))
-    p, r, *_ = precision_recall(gts, dets)
+    p, r, *_ = circle_precision_recall(gts, dets)
     assert sum(map(len, gts)) >= 6
     assert r >= 0.8 and p >= 0.8, (p, r)
     # the classifier is what removes the candidates' false positives
     raw = [S.detect_screws(f.rgb, f.intrinsics, z_m=work_distance_m(f), classify=False)
            for f, _, _ in (load_top(q) for q in held_out)]
-    assert precision_recall(gts, raw)[0] < p
+    assert circle_precision_recall(gts, raw)[0] < p
     d = dets[0].to_json()
     assert {"center_px", "radius_px", "score", "box_xyxy"} <= set(d[0])
 

@@ -1,28 +1,15 @@
-"""View planning and the arm's motion-time model."""
+"""View planning: set cover of the occupied slots, visiting order, unobserved slots checked on the way."""
 
 from __future__ import annotations
-
-import math
 
 import numpy as np
 import pytest
 
 from cellsight.cells.tuberack.views import plan_views, raster_plan
 from cellsight.core.rack import RackModel
-from cellsight.sim.robot import MotionModel, SimArm
+from cellsight.hw.motion import MotionModel
 
-
-def test_trapezoid_motion_time():
-    m = MotionModel(v_max_m_s=0.25, accel_m_s2=1.0, settle_s=0.25)
-    assert m.move_time(0) == 0
-    assert math.isclose(m.move_time(0.01), 2 * math.sqrt(0.01))  # never reaches v_max (needs 62.5 mm)
-    assert math.isclose(m.move_time(0.5), 0.5 / 0.25 + 0.25)
-    d = 0.0625  # exactly v^2 / a: both formulas agree
-    assert math.isclose(d / 0.25 + 0.25, 2 * math.sqrt(d / 1.0))
-    arm = SimArm(m)
-    arm.move_to([0.1, 0, 0])
-    arm.move_to([0.1, 0.1, 0])
-    assert arm.moves == 2 and math.isclose(arm.elapsed_s, 2 * (m.move_time(0.1) + 0.25))
+M = MotionModel()
 
 
 @pytest.mark.parametrize("n", [1, 10, 25, 40, 50])
@@ -32,13 +19,13 @@ def test_plan_covers_every_occupied_slot_within_the_radius(n):
     occ = np.zeros(50, bool)
     occ[rng.choice(50, n, replace=False)] = True
     occ = occ.reshape(5, 10)
-    plan = plan_views(rack, occ, cover_radius_m=0.022, start_xy=np.zeros(2))
+    plan = plan_views(rack, occ, M, cover_radius_m=0.022, start_xy=np.zeros(2))
     covered = [s for c in plan.covers for s in c]
     assert sorted(covered) == sorted((int(r), int(c)) for r, c in zip(*np.nonzero(occ)))  # each once
     for centre, slots in zip(plan.centers_rack, plan.covers):
         for r, c in slots:
             assert np.linalg.norm(rack.slot_xy(r, c) - centre) <= 0.022 + 1e-9
-    base = raster_plan(rack, occ, start_xy=np.zeros(2))
+    base = raster_plan(rack, occ, M, start_xy=np.zeros(2))
     assert len(base.centers_rack) == n and plan.motion_s <= base.motion_s + 1e-9
     if n == 40:
         assert plan.motion_s <= 0.5 * base.motion_s  # the issue's target
@@ -51,8 +38,8 @@ def test_unobserved_slots_are_checked_by_views_planned_anyway():
     occ[rng.choice(50, 25, replace=False)] = True
     occ = occ.reshape(5, 10)
     unobserved = ~occ & (rng.random((5, 10)) < 0.5)
-    plain = plan_views(rack, occ, start_xy=np.zeros(2))
-    plan = plan_views(rack, occ, start_xy=np.zeros(2), unobserved=unobserved)
+    plain = plan_views(rack, occ, M, start_xy=np.zeros(2))
+    plan = plan_views(rack, occ, M, start_xy=np.zeros(2), unobserved=unobserved)
     assert sorted(s for c in plan.covers for s in c) == sorted(s for c in plain.covers for s in c)
     checked = [s for c in plan.checks for s in c]
     assert checked and len(checked) == len(set(checked))
@@ -65,5 +52,5 @@ def test_unobserved_slots_are_checked_by_views_planned_anyway():
 
 
 def test_empty_rack_needs_no_views():
-    plan = plan_views(RackModel.standard(), np.zeros((5, 10), bool))
+    plan = plan_views(RackModel.standard(), np.zeros((5, 10), bool), M)
     assert len(plan.centers_rack) == 0 and plan.motion_s == 0

@@ -73,7 +73,7 @@ class DepalletPlan:
 
     def to_json(self) -> dict[str, Any]:
         """The ``depalletize plan`` result (issue #9 layout, plus per-instance diagnostics)."""
-        from cellsight.io.rle import encode_mask
+        from cellsight.core.rle import encode_mask
 
         out = []
         for k, (iid, g) in enumerate(zip(self.ids, self.grasps)):

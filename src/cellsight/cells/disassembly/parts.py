@@ -23,7 +23,7 @@ import numpy as np
 from cellsight.core.errors import InputError
 from cellsight.core.frame import RGBDFrame
 from cellsight.core.geometry import transform_points
-from cellsight.io.rle import encode_mask
+from cellsight.core.rle import encode_mask
 
 MODELS_DIR = Path(__file__).resolve().parents[2] / "models"
 SHIPPED_VARIANTS = ("rgb", "rgbxyz")
@@ -45,7 +45,7 @@ class PartsModel:
 
 def load_parts_model(folder: str | Path) -> PartsModel:
     """Load a parts model folder; InputError (one line) when it is missing or not a 12-class parts model."""
-    from cellsight.segment.data import HDD_PARTS
+    from cellsight.core.classes import HDD_PARTS
     from cellsight.segment.masknet.infer import MaskNetSegmenter
 
     p = Path(folder)
@@ -78,11 +78,11 @@ def _r(v: np.ndarray, nd: int = 6) -> list[float]:
 
 def detect_parts(model: PartsModel, frame: RGBDFrame, image: str, pixel_map: Any = None) -> list[dict[str, Any]]:
     """Parts in ``frame`` (named ``image`` in the document: "top" | "rgbd") as predicate dicts:
-    ``class`` (name), ``class_id`` (taxonomy id 1-12, hdd_parts.PART_CLASSES), ``score``, ``image``,
+    ``class`` (name), ``class_id`` (taxonomy id 1-12, core.classes.PART_CLASSES), ``score``, ``image``,
     ``box_xyxy`` (px), ``center_px`` (mask centroid, px), ``area_px``, ``mask`` (COCO RLE at the frame's
     resolution) and, when 3-D is known, ``center_camera_m`` (the frame's camera; RGB-D frame only) and
     ``center_world_m`` (needs the frame's T_world_camera, or the pixel map for the top frame)."""
-    from cellsight.sim.scenes.hdd_parts import PART_CLASSES
+    from cellsight.core.classes import PART_CLASSES
 
     ids = sorted(PART_CLASSES)
     inst = model.segmenter.segment(frame)

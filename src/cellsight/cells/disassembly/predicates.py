@@ -34,7 +34,7 @@ from cellsight.cells.disassembly.pixel3d import PixelMapConfig, fit_pixel_map
 from cellsight.core.errors import InputError
 from cellsight.core.frame import RGBDFrame, load_frame
 from cellsight.core.geometry import transform_points
-from cellsight.io.rle import encode_mask
+from cellsight.core.rle import encode_mask
 
 FORMAT = "cellsight-hdd-predicates/1"
 
@@ -65,8 +65,7 @@ def load_scene(path: str | Path) -> tuple[RGBDFrame, RGBDFrame | None]:
 
 def _screws(frame: RGBDFrame, pixel_map: Any) -> list[dict[str, Any]]:
     """Screws in ``frame``'s image; 3-D centres (world) and head diameters from the pixel map or its own depth."""
-    from cellsight.cells.disassembly.screw_data import work_distance_m
-    from cellsight.cells.disassembly.screws import detect_screws
+    from cellsight.cells.disassembly.screws import detect_screws, work_distance_m
 
     if frame.rgb is None:
         return []

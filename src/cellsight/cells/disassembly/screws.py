@@ -23,6 +23,8 @@ import numpy as np
 from cellsight.cells.disassembly.screw_centers import decode, get_center_model, sample
 from cellsight.core.camera import CameraIntrinsics
 from cellsight.core.errors import InputError
+from cellsight.core.frame import RGBDFrame
+from cellsight.segment.metrics import circle_iou
 
 CROP = 32          # classifier input, pixels (48 was tried: 97.7 % vs 98.4 % on validation)
 CROP_SCALE = 2.4   # crop side = CROP_SCALE x the candidate diameter (context around the head)
@@ -131,18 +133,6 @@ def blob_candidates(gray: np.ndarray, r: tuple[float, float]) -> np.ndarray:
         kps = cv2.SimpleBlobDetector_create(p).detect(gray)
         out += [(k.pt[0], k.pt[1], k.size / 2, 0.5) for k in kps]
     return np.array(out, float).reshape(-1, 4)
-
-
-def circle_iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """IoU of the circles' bounding boxes, (len(a), len(b))."""
-    if len(a) == 0 or len(b) == 0:
-        return np.zeros((len(a), len(b)))
-    la, lb = a[:, None, :2] - a[:, None, 2:3], b[None, :, :2] - b[None, :, 2:3]
-    ha, hb = a[:, None, :2] + a[:, None, 2:3], b[None, :, :2] + b[None, :, 2:3]
-    wh = np.clip(np.minimum(ha, hb) - np.maximum(la, lb), 0, None)
-    inter = wh[..., 0] * wh[..., 1]
-    area_a, area_b = (2 * a[:, 2]) ** 2, (2 * b[:, 2]) ** 2
-    return inter / (area_a[:, None] + area_b[None] - inter)
 
 
 def nms(c: np.ndarray, iou: float, centre_inside: bool = False) -> np.ndarray:
@@ -294,3 +284,12 @@ def detect_screws(rgb: np.ndarray, K: CameraIntrinsics | None = None, depth_m: n
                                          (det.centers_px[:, 1] - K.cy) * z / K.fy, z], 1)
         det.diameters_mm = 2 * det.radii_px * z / ((K.fx + K.fy) / 2) * 1000
     return det
+
+def work_distance_m(frame: RGBDFrame) -> float | None:
+    """Distance from the camera to the work surface (world z = 0, our convention) along its optical axis."""
+    T = frame.T_world_camera
+    if T is None:
+        return None
+    axis_z = T[2, 2]  # world-z component of the optical axis
+    return float(-T[2, 3] / axis_z) if axis_z < -1e-6 else None
+

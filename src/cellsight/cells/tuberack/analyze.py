@@ -12,13 +12,13 @@ from typing import Any
 import numpy as np
 
 from cellsight.cells.tuberack.caps import Cap, CapConfig, extract_caps
+from cellsight.cells.tuberack.features import FEATURE_VERSION, cap_features, clipped_fraction, plate_colour, view_gains
 from cellsight.cells.tuberack.pipeline import estimate_occupancy
 from cellsight.core.errors import InputError
 from cellsight.core.frame import RGBDFrame, load_frame
 from cellsight.core.geometry import project_points, transform_points
 from cellsight.core.rack import RackModel
 from cellsight.core.transforms import invert
-from cellsight.recognize.features import FEATURE_VERSION, cap_features, clipped_fraction, plate_colour, view_gains
 from cellsight.recognize.library import Observation, TypeLibrary
 from cellsight.recognize.openset import OpenSetConfig, assign
 

@@ -9,12 +9,20 @@ The baseline is the paper's: one view above every occupied slot, in raster order
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
+from typing import Protocol
 
 import numpy as np
 
 from cellsight.core.rack import RackModel
-from cellsight.sim.robot import MotionModel
+
+
+class PathTimer(Protocol):
+    """What the planner needs of a robot's motion model (``cellsight.hw.motion.MotionModel`` is one): the time in
+    seconds to visit ``points`` (x, y metres) in order from ``start``."""
+
+    def path_time(self, points: Sequence[Sequence[float]], start: Sequence[float] | None = None) -> float: ...
 
 
 @dataclass
@@ -32,7 +40,7 @@ class ViewPlan:
                 "checks": [[list(s) for s in c] for c in self.checks]}
 
 
-def raster_plan(rack: RackModel, occupancy: np.ndarray, model: MotionModel = MotionModel(),
+def raster_plan(rack: RackModel, occupancy: np.ndarray, model: PathTimer,
                 start_xy: np.ndarray | None = None) -> ViewPlan:
     """The paper's baseline: one view above every occupied slot, row by row."""
     slots = [(int(r), int(c)) for r, c in zip(*np.nonzero(occupancy))]
@@ -40,8 +48,8 @@ def raster_plan(rack: RackModel, occupancy: np.ndarray, model: MotionModel = Mot
     return ViewPlan(centers, [[s] for s in slots], _time(centers, model, start_xy), "raster")
 
 
-def plan_views(rack: RackModel, occupancy: np.ndarray, cover_radius_m: float = 0.022,
-               model: MotionModel = MotionModel(), start_xy: np.ndarray | None = None,
+def plan_views(rack: RackModel, occupancy: np.ndarray, model: PathTimer, cover_radius_m: float = 0.022,
+               start_xy: np.ndarray | None = None,
                unobserved: np.ndarray | None = None, check_weight: float = 0.5, check_radius_m: float = 0.032
                ) -> ViewPlan:
     """Few views that together cover every occupied slot, in a short visiting order.
@@ -89,7 +97,7 @@ def plan_views(rack: RackModel, occupancy: np.ndarray, cover_radius_m: float = 0
     return ViewPlan(centers, covers, _time(centers, model, start_xy), "planned", checks)
 
 
-def _time(centers: np.ndarray, model: MotionModel, start_xy: np.ndarray | None) -> float:
+def _time(centers: np.ndarray, model: PathTimer, start_xy: np.ndarray | None) -> float:
     start = None if start_xy is None else np.asarray(start_xy, float)
     return model.path_time(list(centers), start)
 

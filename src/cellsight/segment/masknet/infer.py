@@ -19,8 +19,9 @@ import numpy as np
 
 from cellsight.core.errors import InputError, NoDataError
 from cellsight.core.frame import RGBDFrame
+from cellsight.core.geometry import xyz_map
 from cellsight.core.instances import Instances
-from cellsight.segment.data import normalise_xyz, xyz_map
+from cellsight.segment.data import normalise_xyz
 from cellsight.segment.masknet.config import MaskNetConfig
 
 SHIPPED = Path(__file__).resolve().parents[2] / "models" / "masknet"

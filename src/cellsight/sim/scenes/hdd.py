@@ -23,13 +23,14 @@ from scipy import ndimage
 from scipy.spatial.transform import Rotation
 
 from cellsight.core.camera import CameraIntrinsics
+from cellsight.core.classes import CLASS_ID, CLASSES
 from cellsight.core.errors import UsageError
 from cellsight.core.transforms import look_at, make_transform
 from cellsight.sim import primitives as prim
 from cellsight.sim.render import RenderConfig
 from cellsight.sim.scene import Body, Light, Material, Scene, View
 from cellsight.sim.scenes import hdd_parts as hp
-from cellsight.sim.scenes.hdd_parts import CLASS_ID, LENGTH_MM, LID_MM, STAGES, WIDTH_MM
+from cellsight.sim.scenes.hdd_parts import LENGTH_MM, LID_MM, STAGES, WIDTH_MM
 from cellsight.sim.scenes.tuberack import srgb_to_linear
 
 GT_CELL_MM = 0.25
@@ -317,7 +318,7 @@ class HddScene:
         instances = [{"id": 1, "class": "table"}]
         screws = []
         for p in self.parts:
-            instances.append({"id": p.instance_id, "class": hp.CLASSES[p.class_id], "misplaced": p.misplaced})
+            instances.append({"id": p.instance_id, "class": CLASSES[p.class_id], "misplaced": p.misplaced})
             if p.head_d_mm is not None:
                 c = R @ (np.array([*p.xy_mm, p.top_mm]) / 1000) + t
                 screws.append({"id": p.instance_id, "center_world_m": [round(float(v), 7) for v in c],
@@ -326,7 +327,7 @@ class HddScene:
                 "brand": self.brand.name, "stage": self.stage, "table_state": self.table_state,
                 "damaged": self.damaged, "surface_height_mm": self.surface_mm,
                 "T_world_drive": np.round(self.T_world_drive, 9).tolist(),
-                "classes": {str(k): v for k, v in hp.CLASSES.items()}, "instances": instances, "screws": screws,
+                "classes": {str(k): v for k, v in CLASSES.items()}, "instances": instances, "screws": screws,
                 "gaps": gaps, "ignore_gaps": ignore,
                 "gap_grid": {"file": "gaps.png", "cell_mm": GT_CELL_MM,
                              "origin_drive_mm": [-LENGTH_MM / 2 + GT_CELL_MM / 2, -WIDTH_MM / 2 + GT_CELL_MM / 2]}}

@@ -16,25 +16,6 @@ import numpy as np
 from cellsight.sim import primitives as prim
 from cellsight.sim.primitives import Mesh
 
-#: The 12 part classes (ids are the values in classes.png). Screws and the table have their own ids after them.
-PART_CLASSES = {
-    1: "base",             # the bay: die-cast base with cavities (the last part left)
-    2: "lid",              # top cover, with its label
-    3: "pcb",              # controller board on the underside, chips included
-    4: "platter",          # one instance per disk
-    5: "spindle_hub",      # motor hub the platters sit on
-    6: "clamp",            # platter clamp ring on the hub
-    7: "head_stack",       # actuator arm, pivot and voice coil
-    8: "actuator_magnet",  # voice-coil magnet and its top plate
-    9: "flex_cable",       # flexible ribbon from the head stack to the connector
-    10: "parking_ramp",    # plastic ramp at the platter edge
-    11: "connector",       # SATA power/data connector
-    12: "air_filter",      # recirculation filter
-}
-SCREW_CLASS, TABLE_CLASS = 13, 14
-CLASSES = {0: "background", **PART_CLASSES, SCREW_CLASS: "screw", TABLE_CLASS: "table"}
-CLASS_ID = {v: k for k, v in CLASSES.items()}
-
 LENGTH_MM, WIDTH_MM, HEIGHT_MM = 147.0, 101.6, 26.1
 LID_MM = 1.1
 CELL_MM = 0.5

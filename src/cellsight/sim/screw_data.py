@@ -17,20 +17,12 @@ from cellsight.cells.disassembly.screws import (
     crops,
     preprocess,
     radius_range,
+    work_distance_m,
 )
 from cellsight.core.camera import CameraIntrinsics
 from cellsight.core.frame import RGBDFrame, load_frame
 
 SCREW_STAGES = ("pcb", "lid_on", "lid_off")
-
-
-def work_distance_m(frame: RGBDFrame) -> float | None:
-    """Distance from the camera to the work surface (world z = 0, our convention) along its optical axis."""
-    T = frame.T_world_camera
-    if T is None:
-        return None
-    axis_z = T[2, 2]  # world-z component of the optical axis
-    return float(-T[2, 3] / axis_z) if axis_z < -1e-6 else None
 
 
 def gt_screws_px(gt: dict[str, Any], K: CameraIntrinsics, T_world_camera: np.ndarray, visible: set[int] | None

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from pycocotools import mask as mask_utils
 
-from cellsight.io.rle import decode_mask, decode_masks, encode_mask, encode_masks
+from cellsight.core.rle import decode_mask, decode_masks, encode_mask, encode_masks
 
 pytestmark = pytest.mark.filterwarnings("ignore:__array__ implementation:DeprecationWarning")  # pycocotools
 

@@ -53,7 +53,7 @@ class MotionModel:
 
 
 @dataclass
-class SimArm:
+class TimedArm:
     """Keeps the camera position and the accumulated motion time; ``move_to`` returns the move's duration."""
 
     model: MotionModel = field(default_factory=MotionModel)

@@ -14,9 +14,9 @@ from cellsight.cells.tuberack.views import plan_views, raster_plan
 from cellsight.core.errors import UsageError
 from cellsight.core.rack import RackModel
 from cellsight.core.transforms import invert
+from cellsight.hw.motion import MotionModel, TimedArm
 from cellsight.sim.capture import capture, write_capture
 from cellsight.sim.render import Renderer
-from cellsight.sim.robot import MotionModel, SimArm
 from cellsight.sim.scenes.tuberack import TubeRackConfig, make_tuberack_scene
 from cellsight.sim.sensors import get_sensor
 
@@ -49,7 +49,7 @@ def simulated_scan(out_dir: str | Path, seed: int, index: int = 0, config: TubeR
             plan = plan_views(rack, occ.occupancy, model=model, start_xy=start, unobserved=occ.unobserved)
         else:
             plan = raster_plan(rack, occ.occupancy, model=model, start_xy=start)
-        arm = SimArm(model, position=np.append(start, 0.0))
+        arm = TimedArm(model, position=np.append(start, 0.0))
         checks = plan.checks or [[] for _ in plan.covers]
         for k, (xy, covers, chk) in enumerate(zip(plan.centers_rack, plan.covers, checks)):
             view = trs.view_at(xy, f"local/v{k:02d}", k, T_world_rack)

@@ -6,8 +6,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from cellsight.cells.depalletize.cell import Conveyor, CycleModel, MagneticGripper, TransferPlatform
-from cellsight.cells.depalletize.loop import LoopConfig, calibration_error, run_pallet, summarize
+from cellsight.hw.pallet_cell import Conveyor, CycleModel, MagneticGripper, TransferPlatform
+from cellsight.hw.sim_pallet import LoopConfig, calibration_error, run_pallet, summarize
 from cellsight.sim.scenes.pallet import PalletConfig, make_pallet_scene
 
 SMALL = PalletConfig(layers=(2, 2), top_remaining=(3, 5), image_scale=0.5)

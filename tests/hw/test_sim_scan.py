@@ -6,10 +6,10 @@ import json
 
 import numpy as np
 
-from cellsight.cells.tuberack.active import simulated_scan
 from cellsight.cells.tuberack.analyze import analyze_scan
 from cellsight.cli.main import main
 from cellsight.core.rack import RackModel
+from cellsight.hw.sim_scan import simulated_scan
 from cellsight.sim.scenes.tuberack import TubeRackConfig
 
 

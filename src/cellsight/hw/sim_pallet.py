@@ -17,9 +17,9 @@ from typing import Any
 
 import numpy as np
 
-from cellsight.cells.depalletize.cell import Conveyor, CycleModel, MagneticGripper, TransferPlatform
 from cellsight.cells.depalletize.pipeline import PlanConfig, plan_frame
 from cellsight.core.transforms import invert, make_transform, rotation_about
+from cellsight.hw.pallet_cell import Conveyor, CycleModel, MagneticGripper, TransferPlatform
 from cellsight.sim.scenes.pallet import PalletScene, sensor_rng
 from cellsight.sim.sensors import get_sensor
 
@@ -193,7 +193,7 @@ def _look(ps: PalletScene, station: int, renderer: Any, sensor: Any, capture_ind
 
 def summarize(runs: list[PalletRun], length_class: str | None = None) -> dict[str, Any]:
     """success_rate, picks, failures, halted, grasp_err_mm {mean, max, std}, cycle time, double/missed picks."""
-    from cellsight.cells.depalletize.cell import MANUAL_S_PER_PART
+    from cellsight.hw.pallet_cell import MANUAL_S_PER_PART
 
     recs = [r for run in runs for r in run.records]
     ok = [r for r in recs if r["success"]]

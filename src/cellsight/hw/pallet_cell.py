@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from cellsight.sim.robot import MotionModel
+from cellsight.hw.motion import MotionModel
 
 #: Manual handling time per camshaft (s) by length class. ASSUMED placeholders, not the paper's Table 5 values.
 MANUAL_S_PER_PART = {"short": 20.0, "medium": 22.0, "long": 25.0}
