@@ -101,3 +101,25 @@ def test_contract_catches_a_stray_import(tmp_path, layer, stray):
     """The contracts are not vacuous: the unchanged copy passes, a copy with one forbidden import fails."""
     want = cli.EXIT_STATUS_SUCCESS if stray is None else cli.EXIT_STATUS_ERROR
     assert _lint_copy(tmp_path, stray, layer or "core") == want
+
+
+#: Functions may hold at most this many lines (def to last line); the compiled per-pixel kernels are exempt (a Numba
+#: kernel is one loop nest by design).
+MAX_FUNCTION_LINES = 80
+EXEMPT = {"sim/_kernels.py"}
+
+
+def test_no_function_over_80_lines():
+    import ast
+
+    src = ROOT / "src" / "cellsight"
+    long = []
+    for p in sorted(src.rglob("*.py")):
+        if p.relative_to(src).as_posix() in EXEMPT:
+            continue
+        for node in ast.walk(ast.parse(p.read_text())):
+            if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef):
+                n = node.end_lineno - node.lineno + 1
+                if n > MAX_FUNCTION_LINES:
+                    long.append(f"{p.relative_to(src)}:{node.lineno} {node.name} ({n} lines)")
+    assert long == []

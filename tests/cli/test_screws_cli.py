@@ -32,8 +32,9 @@ def lid_on(tmp_path_factory):
 def _score(scene, doc):
     _, _, gts = load_top(scene)
     s = doc["screws"]
-    det = Screws(np.array([d["center_px"] for d in s], np.float32).reshape(-1, 2),
-                 np.array([d["radius_px"] for d in s], np.float32), np.array([d["score"] for d in s], np.float32))
+    det = Screws.from_circles(np.array([d["center_px"] for d in s], np.float32).reshape(-1, 2),
+                              np.array([d["radius_px"] for d in s], np.float32),
+                              np.array([d["score"] for d in s], np.float32))
     return circle_precision_recall([gts], [det]), len(gts)
 
 

@@ -11,11 +11,13 @@ from cellsight.core.camera import CameraIntrinsics
 from cellsight.core.errors import InputError, NoDataError
 from cellsight.core.geometry import (
     backproject_depth,
+    backproject_pixels,
     depth_to_points,
     fit_plane,
     pca_oriented_box,
     project_points,
     transform_points,
+    undistort_pixels,
 )
 from cellsight.core.transforms import invert, make_transform
 
@@ -162,3 +164,48 @@ def test_pca_box_degenerate_masks():
     box = pca_oriented_box(one)
     assert (box.length, box.width) == (1.0, 1.0)
     np.testing.assert_array_equal(box.center, [3, 2])
+
+
+# Lens distortion: one geometry path that honours camera.json's OpenCV coefficients.
+
+DIST = (-0.12, 0.05, 0.001, -0.0008, 0.01)
+KD = CameraIntrinsics(64, 48, 50.0, 52.0, 31.2, 24.1, DIST)
+
+
+def test_project_points_follows_opencv_distortion():
+    rng = np.random.default_rng(0)
+    P = np.column_stack([rng.uniform(-0.3, 0.3, 40), rng.uniform(-0.2, 0.2, 40), rng.uniform(0.5, 1.5, 40)])
+    uv, z = project_points(P, KD)
+    ref, _ = cv2.projectPoints(P.reshape(-1, 1, 3), np.zeros(3), np.zeros(3), KD.matrix, np.array(DIST))
+    assert np.allclose(uv, ref.reshape(-1, 2), atol=1e-9) and np.array_equal(z, P[:, 2])
+    plain, _ = project_points(P, CameraIntrinsics(64, 48, 50.0, 52.0, 31.2, 24.1))
+    assert np.abs(plain - uv).max() > 0.5  # the coefficients above move points by pixels: not ignored
+    uv_b, _ = project_points(np.array([[0.1, 0.1, -1.0], [0.0, 0.0, 1.0]]), KD)
+    assert np.isnan(uv_b[0]).all() and np.allclose(uv_b[1], [KD.cx, KD.cy])
+
+
+def test_backproject_pixels_inverts_project_points_with_distortion():
+    rng = np.random.default_rng(1)
+    P = np.column_stack([rng.uniform(-0.3, 0.3, 30), rng.uniform(-0.2, 0.2, 30), rng.uniform(0.5, 1.5, 30)])
+    uv, z = project_points(P, KD)
+    assert np.allclose(backproject_pixels(uv, z, KD), P, atol=1e-7)
+    K0 = CameraIntrinsics(64, 48, 50.0, 52.0, 31.2, 24.1)
+    uv0, z0 = project_points(P, K0)
+    assert np.allclose(backproject_pixels(uv0, z0, K0), P, atol=1e-12)
+    assert np.allclose(undistort_pixels([[K0.cx + 50.0, K0.cy]], K0), [[1.0, 0.0]])
+    assert backproject_pixels(np.zeros((0, 2)), np.zeros(0), KD).shape == (0, 3)
+
+
+def test_backproject_depth_with_distortion_reprojects_to_its_pixel():
+    depth = np.full(KD.shape, 0.8, np.float32)
+    depth[0, 0] = np.nan
+    xyz = backproject_depth(depth, KD)
+    assert np.isnan(xyz[0, 0]).all()
+    vv, uu = np.mgrid[0:KD.height, 0:KD.width]
+    ok = np.isfinite(xyz[..., 2])
+    uv, _ = project_points(xyz[ok].astype(np.float64), KD)
+    assert np.abs(uv - np.column_stack([uu[ok], vv[ok]])).max() < 1e-3  # float32 rays
+    zero = CameraIntrinsics(64, 48, 50.0, 52.0, 31.2, 24.1, (0.0,) * 5)  # all-zero coefficients: the pinhole path
+    assert not zero.distorted and KD.distorted
+    pinhole = CameraIntrinsics(64, 48, 50.0, 52.0, 31.2, 24.1)
+    assert np.array_equal(backproject_depth(depth, zero), backproject_depth(depth, pinhole), equal_nan=True)

@@ -51,3 +51,20 @@ def test_a_tube_hidden_from_the_global_view_is_found_in_a_local_view(tmp_path):
 def test_cli_needs_sim(tmp_path, capsys):
     assert main(["tuberack", "scan", "--out", str(tmp_path / "s")]) == 2
     assert "--sim" in capsys.readouterr().err
+
+
+def test_ground_truth_lives_only_in_gt_json(tmp_path):
+    """A local view's meta.json is what a real robot's would be (its plan: covers, checks); the per-view ground
+    truth is in gt.json's views, and analysing the scan never needs it."""
+    s = simulated_scan(tmp_path / "s", 5, 0, TubeRackConfig(tubes=(6, 6), types=(1, 2)))
+    local = sorted((tmp_path / "s" / "local").iterdir())
+    assert s["views"] == len(local) > 0
+    gt = json.loads((tmp_path / "s" / "gt.json").read_text())
+    gt_keys = {"T_world_camera", "cap_center_px", "cap_visible"}
+    for view in local:
+        meta = json.loads((view / "meta.json").read_text())
+        assert not gt_keys & set(meta), (view.name, sorted(meta))
+        assert set(meta) == {"view", "sensor", "covers", "checks"}
+        assert set(gt["views"][f"local/{view.name}"]) >= gt_keys
+    res = analyze_scan(tmp_path / "s", RackModel.standard(), None)
+    assert res["caps_found"] == int(np.sum(gt["occupancy"])) == 6

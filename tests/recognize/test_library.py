@@ -7,6 +7,7 @@ import sqlite3
 import subprocess
 import sys
 import textwrap
+from contextlib import closing
 
 import numpy as np
 import pytest
@@ -166,3 +167,97 @@ def test_a_library_keeps_its_feature_version(tmp_path):
         with pytest.raises(InputError, match="cap-v1"):
             lib.check_features("cap-v2")
         assert len(lib.types()) == 1  # refused, not changed
+
+
+def _sha(path):
+    import hashlib
+
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def test_a_foreign_sqlite_file_is_refused_and_left_unchanged(tmp_path):
+    foreign = tmp_path / "other.sqlite"
+    with sqlite3.connect(foreign) as c:
+        c.execute("CREATE TABLE invoices (id INTEGER PRIMARY KEY, total REAL)")
+        c.execute("INSERT INTO invoices(total) VALUES (12.5)")
+    before = _sha(foreign)
+    for create in (True, False):
+        with pytest.raises(InputError, match="another application's SQLite file, tables invoices"):
+            TypeLibrary(foreign, create=create)
+    assert _sha(foreign) == before
+    other_app = tmp_path / "app.sqlite"
+    with sqlite3.connect(other_app) as c:
+        c.execute("PRAGMA application_id=1234")
+        c.execute("CREATE TABLE meta (key TEXT PRIMARY KEY, value TEXT NOT NULL)")
+    with pytest.raises(InputError, match="another application"):
+        TypeLibrary(other_app)
+
+
+def test_a_newer_schema_is_refused_unchanged(tmp_path):
+    path = tmp_path / "lib.sqlite"
+    with TypeLibrary(path) as lib:
+        _scan(lib, "s", new_groups=1)
+    with sqlite3.connect(path) as c:
+        c.execute("UPDATE meta SET value='7' WHERE key='schema_version'")
+    before = _sha(path)
+    with pytest.raises(InputError, match="schema 7 is newer than this cellsight"):
+        TypeLibrary(path)
+    assert _sha(path) == before
+
+
+def test_libraries_carry_our_application_id_and_legacy_ones_open(tmp_path):
+    path = tmp_path / "lib.sqlite"
+    TypeLibrary(path).close()
+    with sqlite3.connect(path) as c:
+        assert c.execute("PRAGMA application_id").fetchone()[0] == 0x43534C54
+        c.execute("PRAGMA application_id=0")  # as libraries made before the id existed
+    with TypeLibrary(path) as lib:
+        assert lib.types() == []
+
+
+def test_damaged_library_gives_a_recovery_message(tmp_path):
+    path = tmp_path / "lib.sqlite"
+    with TypeLibrary(path) as lib:
+        ids, _ = _scan(lib, "s", new_groups=1)
+    with closing(sqlite3.connect(path)) as c:  # a blob cut to a length no float32 vector has
+        c.execute("UPDATE types SET prototype=X'0102030405'")
+        c.commit()
+    with TypeLibrary(path) as lib, pytest.raises(InputError, match="prototype is damaged.*types restore"):
+        lib.types()
+    with closing(sqlite3.connect(path)) as c:  # the last close checkpoints the WAL into the file
+        root = c.execute("SELECT rootpage FROM sqlite_master WHERE name='types'").fetchone()[0]
+        page = c.execute("PRAGMA page_size").fetchone()[0]
+    raw = bytearray(path.read_bytes())
+    raw[(root - 1) * page:(root - 1) * page + 8] = b"\xff" * 8  # trash the types table's page header
+    path.write_bytes(bytes(raw))
+    with pytest.raises(InputError, match="damaged|not a cellsight type library"):
+        TypeLibrary(path)
+
+
+def test_backup_check_restore(tmp_path, capsys):
+    path, bak = tmp_path / "lib.sqlite", tmp_path / "bak.sqlite"
+    with TypeLibrary(path) as lib:
+        _scan(lib, "s", new_groups=2)
+    assert main(["types", "backup", str(bak), "--library", str(path)]) == 0
+    assert main(["types", "check", "--library", str(bak)]) == 0
+    assert "2 types, 4 observations" in capsys.readouterr().out
+    with TypeLibrary(path) as lib:  # a later scan, then damage: restore brings back the backup's content
+        _scan(lib, "s2", new_groups=1, seed=5)
+    path.write_bytes(b"garbage" * 100)
+    for f in (tmp_path / "lib.sqlite-wal", tmp_path / "lib.sqlite-shm"):
+        f.unlink(missing_ok=True)
+    assert main(["types", "check", "--library", str(path)]) == 3
+    assert main(["types", "restore", str(bak), "--library", str(path)]) == 0
+    with TypeLibrary(path) as lib:
+        assert len(lib.types()) == 2
+    with TypeLibrary(path) as lib:  # restore over a healthy library replaces its content too
+        _scan(lib, "s3", new_groups=1, seed=9)
+    assert main(["types", "restore", str(bak), "--library", str(path)]) == 0
+    with TypeLibrary(path) as lib:
+        assert len(lib.types()) == 2
+    capsys.readouterr()
+    assert main(["types", "backup", str(path), "--library", str(path)]) == 2
+    assert main(["types", "restore", str(tmp_path / "none.sqlite"), "--library", str(path)]) == 3
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and err.count("error:") == 2
+    assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".")) == []  # no temp file left

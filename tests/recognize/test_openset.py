@@ -93,7 +93,7 @@ def cap_sets(tmp_path_factory):
             f = load_frame(view)
             caps = extract_caps(f, rack, T_wr, [(r, c)])
             if caps:
-                F.append(cap_features(f.rgb, caps[0]))
+                F.append(cap_features(f.rgb, caps)[0])
                 T.append(gt["types"][r][c])
         out.append((np.array(F), T))
     return out

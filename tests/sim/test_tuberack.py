@@ -378,3 +378,12 @@ def test_slot_xy_convention():
     assert np.allclose(RACK.slot_xy(0, 0), [-(RACK.cols - 1) / 2 * px, (RACK.rows - 1) / 2 * py])
     centres = RACK.slot_centers()
     assert np.allclose(centres[..., :2], xy) and np.allclose(centres[..., 2], RACK.top_height_mm / 1000)
+
+
+def test_ground_truth_is_only_in_gt_json(local_scan):
+    """A view's meta.json is what a real capture would carry; the per-view truth is in gt.json alone."""
+    import json
+
+    for meta in sorted(local_scan.glob("**/meta.json")):
+        keys = set(json.loads(meta.read_text()))
+        assert not keys & {"cap_center_px", "cap_visible", "T_world_camera"}, meta

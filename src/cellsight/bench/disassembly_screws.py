@@ -46,7 +46,7 @@ def heatmap_detections(rgb: np.ndarray, K: Any, z_m: float | None, config: Screw
     r = radius_range(K, z_m, config)
     heat = center_output(rgb, r, config)
     c = decode(heat[0], heat[1], rgb.shape[:2], 0.05) if heat is not None else np.zeros((0, 4))
-    return Screws(c[:, :2].astype(np.float32), c[:, 2].astype(np.float32), c[:, 3].astype(np.float32))
+    return Screws.from_circles(c[:, :2], c[:, 2], c[:, 3])
 
 
 def run(out: Path, n: int = 30, quick: bool = False,

@@ -152,7 +152,12 @@ def register_sim(sim_app: typer.Typer) -> None:
 
 def register_bench(bench_app: typer.Typer) -> None:
     """Add this cell's ``cellsight bench ...`` command(s)."""
+    _register_depalletize_bench(bench_app)
+    _register_masknet_bench(bench_app)
+    _register_masknet_ablations_bench(bench_app)
 
+
+def _register_depalletize_bench(bench_app: typer.Typer) -> None:
     @bench_app.command("depalletize")
     def depalletize(
         out: Path = typer.Option(Path("bench_out/depalletize"), "--out", help="Folder for summary.json."),
@@ -178,6 +183,8 @@ def register_bench(bench_app: typer.Typer) -> None:
             f"{s['plan_ms']['median']:.0f} ms (p95 {s['plan_ms']['p95']:.0f}) per 1280x960 frame; "
             f"{s['wall_s']:.0f} s; summary in {out / 'summary.json'}")
 
+
+def _register_masknet_bench(bench_app: typer.Typer) -> None:
     @bench_app.command("masknet")
     def masknet(
         out: Path = typer.Option(Path("bench_out/masknet"), "--out", help="Folder for summary.json and the curves."),
@@ -202,6 +209,8 @@ def register_bench(bench_app: typer.Typer) -> None:
         say(f"{s['frames']} frames of seed {s['seed']} ({s['layers'][0]}-{s['layers'][1]} layers); summary in "
             f"{out / 'summary.json'}")
 
+
+def _register_masknet_ablations_bench(bench_app: typer.Typer) -> None:
     @bench_app.command("masknet-ablations")
     def masknet_ablations(
         out: Path = typer.Option(Path("bench_out/masknet-ablations"), "--out",

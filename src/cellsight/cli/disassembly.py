@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
+from typing import Any
 
 import typer
 
@@ -57,7 +58,7 @@ def gaps(
         frame = load_frame(source)
         res = detect_gaps(frame, config=cfg)
     T = frame.T_world_camera if frame is not None else None
-    doc = {"status": "ok", "gaps": [g.to_json(T) for g in res.gaps],
+    doc = {"status": "ok", "gaps": res.gaps.to_json(T),
            "surface_height_m": round(res.surface_height_m, 6), "timing_ms": res.timing_ms}
     write_json(doc, out)
     if overlay or overlay_path is not None:
@@ -185,6 +186,13 @@ def register_sim(sim_app: typer.Typer) -> None:
 
 
 def register_bench(bench_app: typer.Typer) -> None:
+    """The cell's benchmarks: ``bench disassembly-parts``, ``disassembly-screws`` and ``disassembly-gaps``."""
+    _register_bench_parts(bench_app)
+    _register_bench_screws(bench_app)
+    _register_bench_gaps(bench_app)
+
+
+def _register_bench_parts(bench_app: typer.Typer) -> None:
     @bench_app.command("disassembly-parts")
     def bench_parts(
         out: Path = typer.Option(Path("bench_out/disassembly-parts"), "--out", help="Folder for summary.json."),
@@ -196,26 +204,34 @@ def register_bench(bench_app: typer.Typer) -> None:
                                    help="Lowest score kept for AP (COCO practice: all detections)."),
     ) -> None:
         """HDD paper Table 1: part mask AP / AP50 / AP75 / AP_s,m,l (0-100) on held-out brands and damage."""
-        from cellsight.bench.disassembly_parts import PAPER, run
+        from cellsight.bench.disassembly_parts import run
 
         s = run(out, model, variant, drives, quick, progress=progress, conf=conf)
         write_json(s, out / "summary.json")
-        say(f"{s['drives']} held-out drives ({', '.join(s['brands'])}; {s['gt_instances']} part instances), "
-            f"{s['variant']} model {s['model']}, score threshold {s['conf']}")
-
-        def f(v: float | None) -> str:
-            return "   -" if v is None else f"{v:5.1f}"
-
-        say(f"{'set':22s} {'images':>6s} {'AP':>5s} {'AP50':>5s} {'AP75':>5s} {'AP_s':>5s} {'AP_m':>5s} {'AP_l':>5s}")
-        for name, e in {"all": {"images": s["drives"], **s}, **s["subsets"]}.items():
-            if e["images"]:
-                say(f"{name:22s} {e['images']:6d} {f(e['mask_ap'])} {f(e['ap50'])} {f(e['ap75'])} {f(e['ap_s'])} "
-                    f"{f(e['ap_m'])} {f(e['ap_l'])}")
-        say("per class AP: " + ", ".join(f"{k} {f(v['ap']).strip()}" for k, v in s["per_class"].items()))
-        say(f"{s['ms_per_image_median']:.0f} ms per {s['image_size'][0]}x{s['image_size'][1]} image (median); "
-            "paper mask AP: " + ", ".join(f"{k} {v}" for k, v in PAPER.items()))
+        _print_parts(s)
         say(f"summary in {out / 'summary.json'}")
 
+
+def _print_parts(s: dict[str, Any]) -> None:
+    from cellsight.bench.disassembly_parts import PAPER
+
+    say(f"{s['drives']} held-out drives ({', '.join(s['brands'])}; {s['gt_instances']} part instances), "
+        f"{s['variant']} model {s['model']}, score threshold {s['conf']}")
+
+    def f(v: float | None) -> str:
+        return "   -" if v is None else f"{v:5.1f}"
+
+    say(f"{'set':22s} {'images':>6s} {'AP':>5s} {'AP50':>5s} {'AP75':>5s} {'AP_s':>5s} {'AP_m':>5s} {'AP_l':>5s}")
+    for name, e in {"all": {"images": s["drives"], **s}, **s["subsets"]}.items():
+        if e["images"]:
+            say(f"{name:22s} {e['images']:6d} {f(e['mask_ap'])} {f(e['ap50'])} {f(e['ap75'])} {f(e['ap_s'])} "
+                f"{f(e['ap_m'])} {f(e['ap_l'])}")
+    say("per class AP: " + ", ".join(f"{k} {f(v['ap']).strip()}" for k, v in s["per_class"].items()))
+    say(f"{s['ms_per_image_median']:.0f} ms per {s['image_size'][0]}x{s['image_size'][1]} image (median); "
+        "paper mask AP: " + ", ".join(f"{k} {v}" for k, v in PAPER.items()))
+
+
+def _register_bench_screws(bench_app: typer.Typer) -> None:
     @bench_app.command("disassembly-screws")
     def bench_screws(
         out: Path = typer.Option(Path("bench_out/disassembly-screws"), "--out", help="Folder for summary.json."),
@@ -235,6 +251,8 @@ def register_bench(bench_app: typer.Typer) -> None:
         say(f"full detector at 1200x900: {s['ms_1200x900_median']:.0f} ms (median of 5); paper: detector AP 0.80")
         say(f"summary in {out / 'summary.json'}")
 
+
+def _register_bench_gaps(bench_app: typer.Typer) -> None:
     @bench_app.command("disassembly-gaps")
     def bench_gaps(
         out: Path = typer.Option(Path("bench_out/disassembly-gaps"), "--out", help="Folder for summary.json."),
@@ -250,23 +268,27 @@ def register_bench(bench_app: typer.Typer) -> None:
         s = run(out, n=n, seed=seed, quick=quick, progress=progress)
         s["realdata"] = run_realdata(realdata)
         write_json(s, out / "summary.json")
-        say(f"{'variant':38s} {'view':9s} {'GT':>4s} {'found':>5s} {'FP':>4s} {'prec':>6s} {'recall':>6s} "
-            f"{'vol err':>7s} {'ms':>6s}")
-        for name, entry in s["variants"].items():
-            for view in ("all", "45deg", "top_down"):
-                e = entry[view]
-                ve = "-" if e["volume_error_mean"] is None else f"{e['volume_error_mean']:.3f}"
-                say(f"{name:38s} {view:9s} {e['gt_gaps']:4d} {e['found']:5d} {e['false_positives']:4d} "
-                    f"{e['precision']:6.3f} {e['recall']:6.3f} {ve:>7s} {e['ms_median'] or 0:6.0f}")
-        say("paper: 18 of 21 found, precision 0.833 (DBSCAN) / 0.727 (HDBSCAN), mean volume error 0.243")
-        for view, e in s["pixel_map"].items():
-            if e:
-                say(f"pixel->3D ({view}): paper kNN mean {e['paper_knn']['mean_mm']:.2f} mm / median "
-                    f"{e['paper_knn']['median_mm']:.2f}; ours (z-buffer) mean {e['ours_zbuffer']['mean_mm']:.2f} / "
-                    f"median {e['ours_zbuffer']['median_mm']:.2f} mm (coverage {e['ours_zbuffer']['coverage']:.3f})")
-        if s["realdata"]:
-            r = s["realdata"]
-            largest = [row["volumes_cm3"][:1] for row in r["rows"]]
-            say(f"real PhoXi bin frames: {r['frames']}; gaps per frame {[row['gaps'] for row in r['rows']]}; "
-                f"largest volumes (cm3) {largest}")
+        _print_gaps(s)
         say(f"summary in {out / 'summary.json'}")
+
+
+def _print_gaps(s: dict[str, Any]) -> None:
+    say(f"{'variant':38s} {'view':9s} {'GT':>4s} {'found':>5s} {'FP':>4s} {'prec':>6s} {'recall':>6s} "
+        f"{'vol err':>7s} {'ms':>6s}")
+    for name, entry in s["variants"].items():
+        for view in ("all", "45deg", "top_down"):
+            e = entry[view]
+            ve = "-" if e["volume_error_mean"] is None else f"{e['volume_error_mean']:.3f}"
+            say(f"{name:38s} {view:9s} {e['gt_gaps']:4d} {e['found']:5d} {e['false_positives']:4d} "
+                f"{e['precision']:6.3f} {e['recall']:6.3f} {ve:>7s} {e['ms_median'] or 0:6.0f}")
+    say("paper: 18 of 21 found, precision 0.833 (DBSCAN) / 0.727 (HDBSCAN), mean volume error 0.243")
+    for view, e in s["pixel_map"].items():
+        if e:
+            say(f"pixel->3D ({view}): paper kNN mean {e['paper_knn']['mean_mm']:.2f} mm / median "
+                f"{e['paper_knn']['median_mm']:.2f}; ours (z-buffer) mean {e['ours_zbuffer']['mean_mm']:.2f} / "
+                f"median {e['ours_zbuffer']['median_mm']:.2f} mm (coverage {e['ours_zbuffer']['coverage']:.3f})")
+    if s["realdata"]:
+        r = s["realdata"]
+        largest = [row["volumes_cm3"][:1] for row in r["rows"]]
+        say(f"real PhoXi bin frames: {r['frames']}; gaps per frame {[row['gaps'] for row in r['rows']]}; "
+            f"largest volumes (cm3) {largest}")

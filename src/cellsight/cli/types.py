@@ -9,7 +9,8 @@ import typer
 
 from cellsight.cli.common import say
 
-app = typer.Typer(help="The tube-type library: list, show, name, merge, delete.", no_args_is_help=True)
+app = typer.Typer(help="The tube-type library: list, show, name, merge, delete, check, backup, restore.",
+                  no_args_is_help=True)
 LIB = typer.Option(..., "--library", help="Type library file (SQLite).")
 
 
@@ -63,3 +64,34 @@ def delete(type_id: int = typer.Argument(...), library: Path = LIB) -> None:
     with _open(library) as lib:
         lib.delete(type_id)
     say(f"deleted type {type_id}")
+
+
+@app.command("check")
+def check(library: Path = LIB) -> None:
+    """Check a library read-only: ours, of this schema, not damaged (PRAGMA quick_check); counts."""
+    from cellsight.core.errors import InputError
+    from cellsight.recognize.library import inspect_library
+
+    if not library.is_file():
+        raise InputError(f"{library}: no such type library")
+    info = inspect_library(library)
+    say(f"{library}: ok (schema {info['schema']}, {info['types']} types, {info['observations']} observations)")
+
+
+@app.command("backup")
+def backup(out: Path = typer.Argument(..., help="New backup file."), library: Path = LIB) -> None:
+    """A consistent copy of the library (safe while scans write to it), checked before it is kept."""
+    from cellsight.recognize.library import backup_library
+
+    info = backup_library(library, out)
+    say(f"backed up {library} to {out} ({info['types']} types, {info['observations']} observations)")
+
+
+@app.command("restore")
+def restore(backup_file: Path = typer.Argument(..., help="Backup made by `types backup`."), library: Path = LIB
+            ) -> None:
+    """Replace the library with a checked backup (a damaged or missing library file is replaced whole)."""
+    from cellsight.recognize.library import restore_library
+
+    info = restore_library(backup_file, library)
+    say(f"restored {library} from {backup_file} ({info['types']} types, {info['observations']} observations)")

@@ -44,6 +44,11 @@ class CameraIntrinsics:
         return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
 
     @property
+    def distorted(self) -> bool:
+        """True when ``distortion`` has a non-zero coefficient (projection then follows OpenCV's model)."""
+        return self.distortion is not None and any(d != 0.0 for d in self.distortion)
+
+    @property
     def shape(self) -> tuple[int, int]:
         """Image shape as (height, width)."""
         return (self.height, self.width)

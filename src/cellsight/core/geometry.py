@@ -7,7 +7,9 @@ depth is z-depth in metres (float32, NaN = no measurement).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import lru_cache
 
+import cv2
 import numpy as np
 
 from cellsight.core.camera import CameraIntrinsics
@@ -15,9 +17,46 @@ from cellsight.core.errors import InputError, NoDataError
 
 
 def _pixel_rays(K: CameraIntrinsics) -> tuple[np.ndarray, np.ndarray]:
+    """Normalised ray coordinates x = X/Z, y = Y/Z of every pixel: (W,) and (H,) for a pinhole camera, (H, W) each
+    when ``K`` has lens distortion (the pixel grid undistorted with OpenCV's model)."""
+    if K.distorted:
+        return _distorted_rays(K)
     u = (np.arange(K.width, dtype=np.float32) - np.float32(K.cx)) / np.float32(K.fx)
     v = (np.arange(K.height, dtype=np.float32) - np.float32(K.cy)) / np.float32(K.fy)
     return u, v
+
+
+@lru_cache(maxsize=4)
+def _distorted_rays(K: CameraIntrinsics) -> tuple[np.ndarray, np.ndarray]:
+    uu, vv = np.meshgrid(np.arange(K.width, dtype=np.float64), np.arange(K.height, dtype=np.float64))
+    xy = undistort_pixels(np.column_stack([uu.ravel(), vv.ravel()]), K)
+    x, y = (c.reshape(K.height, K.width).astype(np.float32) for c in xy.T)
+    x.flags.writeable = y.flags.writeable = False
+    return x, y
+
+
+def undistort_pixels(uv: np.ndarray, K: CameraIntrinsics) -> np.ndarray:
+    """(N, 2) pixels -> (N, 2) float64 normalised image coordinates (X/Z, Y/Z), lens distortion removed (OpenCV's
+    model, iterated to 1e-9); without distortion simply ((u - cx) / fx, (v - cy) / fy)."""
+    uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
+    if not K.distorted or len(uv) == 0:
+        return np.column_stack([(uv[:, 0] - K.cx) / K.fx, (uv[:, 1] - K.cy) / K.fy])
+    # OpenCV's default is 5 fixed iterations, visibly short of convergence toward the corners: iterate to 1e-9.
+    crit = (cv2.TERM_CRITERIA_COUNT | cv2.TERM_CRITERIA_EPS, 50, 1e-9)
+    out = cv2.undistortPoints(uv.reshape(-1, 1, 2), K.matrix, np.asarray(K.distortion, np.float64), None, None,
+                              None, crit)
+    return out.reshape(-1, 2)
+
+
+def backproject_pixels(uv: np.ndarray, z: np.ndarray | float, K: CameraIntrinsics) -> np.ndarray:
+    """(N, 2) pixels with depth ``z`` (metres along the optical axis, scalar or (N,)) -> (N, 3) camera-frame
+    points; honours lens distortion. The inverse of ``project_points``."""
+    uv = np.asarray(uv, dtype=np.float64).reshape(-1, 2)
+    z = np.broadcast_to(np.asarray(z, dtype=np.float64), (len(uv),))
+    if not K.distorted:
+        return np.column_stack([(uv[:, 0] - K.cx) * z / K.fx, (uv[:, 1] - K.cy) * z / K.fy, z])
+    xy = undistort_pixels(uv, K)
+    return np.column_stack([xy[:, 0] * z, xy[:, 1] * z, z])
 
 
 def backproject_depth(depth_m: np.ndarray, K: CameraIntrinsics) -> np.ndarray:
@@ -26,6 +65,8 @@ def backproject_depth(depth_m: np.ndarray, K: CameraIntrinsics) -> np.ndarray:
         raise InputError(f"depth is {depth_m.shape[1]}x{depth_m.shape[0]} but the camera is {K.width}x{K.height}")
     z = np.where(depth_m > 0, depth_m, np.nan).astype(np.float32)
     u, v = _pixel_rays(K)
+    if u.ndim == 2:  # distorted: one ray per pixel
+        return np.stack([z * u, z * v, z], axis=-1)
     return np.stack([z * u[None, :], z * v[:, None], z], axis=-1)
 
 
@@ -49,9 +90,19 @@ def xyz_map(depth_m: np.ndarray, intrinsics: CameraIntrinsics) -> np.ndarray:
 
 
 def project_points(points: np.ndarray, K: CameraIntrinsics) -> tuple[np.ndarray, np.ndarray]:
-    """Project (N, 3) camera-frame points: returns uv (N, 2) float64 pixels and z (N,); z <= 0 gives NaN uv."""
+    """Project (N, 3) camera-frame points: returns uv (N, 2) float64 pixels and z (N,); z <= 0 gives NaN uv.
+
+    Lens distortion in ``K`` is applied with OpenCV's model (``cv2.projectPoints``)."""
     P = np.asarray(points, dtype=float).reshape(-1, 3)
     z = P[:, 2]
+    if K.distorted and len(P):
+        front = z > 0
+        uv = np.full((len(P), 2), np.nan)
+        if front.any():
+            img, _ = cv2.projectPoints(P[front].reshape(-1, 1, 3), np.zeros(3), np.zeros(3), K.matrix,
+                                       np.asarray(K.distortion, np.float64))
+            uv[front] = img.reshape(-1, 2)
+        return uv, z
     with np.errstate(divide="ignore", invalid="ignore"):
         uv = np.stack([K.fx * P[:, 0] / z + K.cx, K.fy * P[:, 1] / z + K.cy], axis=1)
     uv[z <= 0] = np.nan

@@ -122,6 +122,106 @@ def write_labelled_frame(frame: Any, path: Path, gt: dict[str, Any]) -> Path:
     return path
 
 
+@dataclass
+class _Collection:
+    """One call's loop state: the rack after the ``done`` moves placed so far, ``k`` the step in hand."""
+
+    out: Path
+    arm: Arm
+    journal: Journal
+    hook: Callable[[str, int], None]
+    say: Callable[[str], None]
+    res: CollectResult
+    state: RackState
+    done: int
+    last_move: dict[str, Any] | None
+    k: int
+
+
+def _open_dataset(out: Path, rack: RackModel, initial: RackState, settings: dict[str, Any]) -> bool:
+    """Check (resume) or start the dataset folder, write collect.json, drop half-written frames; resumed?"""
+    cfg_path = out / "collect.json"
+    resumed = cfg_path.exists()
+    if resumed:
+        _settings_match(json.loads(cfg_path.read_text()), settings)
+    else:
+        if out.exists() and any(out.iterdir()):
+            raise UsageError(f"{out} is not empty and holds no collection run (collect.json); use a new --out")
+        (out / "frames").mkdir(parents=True, exist_ok=True)
+        (out / "initial_state.json").write_text(json.dumps(initial.to_json(rack.name), indent=1) + "\n")
+    cfg_path.write_text(json.dumps(settings, indent=1) + "\n")  # steps may have grown
+    for stale in (out / "frames").glob(".*.tmp"):
+        shutil.rmtree(stale)
+    return resumed
+
+
+def last_placed_move(events: list[dict[str, Any]], done: int) -> dict[str, Any] | None:
+    """{"src", "dst"} of the last of the ``done`` placed moves in the journal (None before the first)."""
+    placed = [e for e in events if e["event"] == "move" and e["step"] < done]
+    return {"src": placed[-1]["src"], "dst": placed[-1]["dst"]} if placed else None
+
+
+def _arm_call(arm: Arm, step: int, what: str, fn: Callable[[], float]) -> float:
+    """``fn()`` (an arm motion, returning its duration); on any failure the arm is stopped first."""
+    try:
+        return fn()
+    except HardwareError as e:
+        arm.stop()
+        raise HardwareError(f"step {step}: {what} failed ({e}); arm stopped. The journal keeps the move: check the "
+                            f"cell, then rerun the same command to resume") from None
+    except Exception as e:  # an SDK exception the adapter did not wrap: still stop first
+        arm.stop()
+        raise HardwareError(f"step {step}: {what} failed ({e.__class__.__name__}: {e}); arm stopped. Rerun the "
+                            f"same command to resume") from None
+    except BaseException:  # Ctrl-C or a kill: halt the arm, then let it through
+        arm.stop()
+        raise
+
+
+def _do_move(run: _Collection, move: dict[str, Any]) -> None:
+    """Finish the journaled ``move`` of step ``run.k``: pick (unless done or the gripper holds it), place."""
+    arm, k = run.arm, run.k
+    src, dst = tuple(move["src"]), tuple(move["dst"])
+    t = 0.0
+    if not move.get("picked"):
+        held = arm.holding()
+        if held:
+            run.say(f"step {k}: the gripper holds the tube from {src}; placing it in {dst}")
+        else:
+            t += _arm_call(arm, k, f"pick at {src}", lambda: arm.pick(src))  # type: ignore[arg-type]
+            run.journal.append({"event": "picked", "step": k})
+            run.hook("picked", k)
+    t += _arm_call(arm, k, f"place at {dst}", lambda: arm.place(dst))  # type: ignore[arg-type]
+    run.journal.append({"event": "placed", "step": k, "motion_s": round(t, 3)})
+    run.hook("placed", k)
+    run.state = run.state.moved(src, dst)  # type: ignore[arg-type]
+    run.done += 1
+    run.res.motion_s.append(t)
+    run.last_move = {"src": list(src), "dst": list(dst)}
+
+
+def frame_gt(state: RackState, rack: RackModel, step: int, last_move: dict[str, Any] | None) -> dict[str, Any]:
+    """The gt.json of the frame captured before step ``step``'s move, the rack being in ``state``."""
+    gt = {"format": GT_FORMAT, "step": step, "rack": rack.name, "rows": rack.rows, "cols": rack.cols,
+          "occupancy": state.occupancy.astype(int).tolist(), "source": "rearrangement journal",
+          "moved_in_previous_step": last_move}
+    if any(t is not None for t in state.types.ravel()):
+        gt["types"] = state.to_json()["types"]
+    return gt
+
+
+def _capture_frame(run: _Collection, camera: Camera, rack: RackModel, capture_pose: np.ndarray | None) -> None:
+    """Frame ``run.k`` with its labels, unless the dataset has it already."""
+    fdir = frame_dir(run.out, run.k)
+    if (fdir / "gt.json").exists():
+        return
+    if capture_pose is not None:
+        _arm_call(run.arm, run.k, "move to the capture pose", lambda: run.arm.move_to(capture_pose))
+    frame = camera.capture()
+    write_labelled_frame(frame, fdir, frame_gt(run.state, rack, run.k, run.last_move))
+    run.res.captured_now += 1
+
+
 def collect_rearrange(camera: Camera, arm: Arm, rack: RackModel, initial: RackState, steps: int, out: str | Path,
                       seed: int = 0, capture_pose: np.ndarray | None = None, settings: dict[str, Any] | None = None,
                       log: Callable[[str], None] | None = None, after_journal: Callable[[str, int], None] | None = None
@@ -136,95 +236,34 @@ def collect_rearrange(camera: Camera, arm: Arm, rack: RackModel, initial: RackSt
         raise InputError(f"initial state is {initial.shape[0]}x{initial.shape[1]}, rack is {rack.rows}x{rack.cols}")
     settings = {"seed": seed, "rack": rack.to_dict(), "initial": initial.to_json(rack.name), **(settings or {}),
                 "steps": steps}
-    cfg_path, journal = out / "collect.json", Journal(out / "journal.jsonl")
-    resumed = cfg_path.exists()
-    if resumed:
-        _settings_match(json.loads(cfg_path.read_text()), settings)
-    else:
-        if out.exists() and any(out.iterdir()):
-            raise UsageError(f"{out} is not empty and holds no collection run (collect.json); use a new --out")
-        (out / "frames").mkdir(parents=True, exist_ok=True)
-        (out / "initial_state.json").write_text(json.dumps(initial.to_json(rack.name), indent=1) + "\n")
-    cfg_path.write_text(json.dumps(settings, indent=1) + "\n")  # steps may have grown
-    for stale in (out / "frames").glob(".*.tmp"):
-        shutil.rmtree(stale)
-    hook = after_journal or (lambda event, step: None)
-    say = log or (lambda msg: None)
+    journal = Journal(out / "journal.jsonl")
+    resumed = _open_dataset(out, rack, initial, settings)
     events = journal.read()
     state, done, pending = replay(initial, events)
-    res = CollectResult(out, 0, done, 0, resumed)
-    placed = [e for e in events if e["event"] == "move" and e["step"] < done]
-    last_move = {"src": placed[-1]["src"], "dst": placed[-1]["dst"]} if placed else None
-
-    def arm_call(what: str, fn: Callable[[], float]) -> float:
-        try:
-            return fn()
-        except HardwareError as e:
-            arm.stop()
-            raise HardwareError(f"step {k}: {what} failed ({e}); arm stopped. The journal keeps the move: check the "
-                                f"cell, then rerun the same command to resume") from None
-        except Exception as e:  # an SDK exception the adapter did not wrap: still stop first
-            arm.stop()
-            raise HardwareError(f"step {k}: {what} failed ({e.__class__.__name__}: {e}); arm stopped. Rerun the "
-                                f"same command to resume") from None
-        except BaseException:  # Ctrl-C or a kill: halt the arm, then let it through
-            arm.stop()
-            raise
-
-    def do_move(move: dict[str, Any]) -> None:
-        nonlocal state, done, last_move
-        src, dst = tuple(move["src"]), tuple(move["dst"])
-        t = 0.0
-        if not move.get("picked"):
-            held = arm.holding()
-            if held:
-                say(f"step {k}: the gripper holds the tube from {src}; placing it in {dst}")
-            else:
-                t += arm_call(f"pick at {src}", lambda: arm.pick(src))  # type: ignore[arg-type]
-                journal.append({"event": "picked", "step": k})
-                hook("picked", k)
-        t += arm_call(f"place at {dst}", lambda: arm.place(dst))  # type: ignore[arg-type]
-        journal.append({"event": "placed", "step": k, "motion_s": round(t, 3)})
-        hook("placed", k)
-        state = state.moved(src, dst)  # type: ignore[arg-type]
-        done += 1
-        res.motion_s.append(t)
-        last_move = {"src": list(src), "dst": list(dst)}
-
-    k = done
+    run = _Collection(out, arm, journal, after_journal or (lambda event, step: None), log or (lambda msg: None),
+                      CollectResult(out, 0, done, 0, resumed), state, done, last_placed_move(events, done), done)
     if pending is not None:
-        if not (frame_dir(out, k) / "gt.json").exists():
-            raise InputError(f"{out}: move {k} is journaled but frame {k} is missing; the dataset is inconsistent")
-        say(f"resuming the move of step {k} ({tuple(pending['src'])} -> {tuple(pending['dst'])})")
-        do_move(pending)
-        k = done
+        if not (frame_dir(out, run.k) / "gt.json").exists():
+            raise InputError(f"{out}: move {run.k} is journaled but frame {run.k} is missing; the dataset is "
+                             "inconsistent")
+        run.say(f"resuming the move of step {run.k} ({tuple(pending['src'])} -> {tuple(pending['dst'])})")
+        _do_move(run, pending)
+        run.k = run.done
     elif resumed:
-        say(f"resuming at step {k} of {steps}")
+        run.say(f"resuming at step {run.k} of {steps}")
     while True:
-        fdir = frame_dir(out, k)
-        if not (fdir / "gt.json").exists():
-            if capture_pose is not None:
-                arm_call("move to the capture pose", lambda: arm.move_to(capture_pose))
-            frame = camera.capture()
-            gt = {"format": GT_FORMAT, "step": k, "rack": rack.name, "rows": rack.rows, "cols": rack.cols,
-                  "occupancy": state.occupancy.astype(int).tolist(), "source": "rearrangement journal",
-                  "moved_in_previous_step": last_move}
-            if any(t is not None for t in state.types.ravel()):
-                gt["types"] = state.to_json()["types"]
-            write_labelled_frame(frame, fdir, gt)
-            res.captured_now += 1
-        if k >= steps:
+        _capture_frame(run, camera, rack, capture_pose)
+        if run.k >= steps:
             break
-        src, dst = choose_move(state, seed, k)
-        tname = state.types[src]
-        move = {"event": "move", "step": k, "src": list(src), "dst": list(dst), "type": tname}
+        src, dst = choose_move(run.state, seed, run.k)
+        move = {"event": "move", "step": run.k, "src": list(src), "dst": list(dst), "type": run.state.types[src]}
         journal.append(move)
-        hook("move", k)
-        do_move(move)
-        k = done
-    res.steps_done = done
-    res.frames = sum(1 for _ in (out / "frames").glob("[0-9]*"))
-    return res
+        run.hook("move", run.k)
+        _do_move(run, move)
+        run.k = run.done
+    run.res.steps_done = run.done
+    run.res.frames = sum(1 for _ in (out / "frames").glob("[0-9]*"))
+    return run.res
 
 
 def dataset_frames(root: str | Path) -> list[tuple[Path, dict[str, Any]]]:

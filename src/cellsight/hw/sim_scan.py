@@ -26,7 +26,10 @@ PLANNERS = ("planned", "raster")
 def simulated_scan(out_dir: str | Path, seed: int, index: int = 0, config: TubeRackConfig | None = None,
                    rack: RackModel | None = None, planner: str = "planned", model: MotionModel = MotionModel()
                    ) -> dict[str, Any]:
-    """Run the loop on simulated scene (seed, index); writes global/, local/vNN/, rack.yaml, gt.json, scan.json."""
+    """Run the loop on simulated scene (seed, index); writes global/, local/vNN/, rack.yaml, gt.json, scan.json.
+
+    A local view's meta.json holds only what the robot knows: the slots the view ``covers`` and ``checks``; all
+    ground truth (per view: ``T_world_camera``, ``cap_center_px``, ``cap_visible``) is in gt.json's ``views``."""
     if planner not in PLANNERS:
         raise UsageError(f"unknown planner {planner!r}; choose planned or raster")
     trs = make_tuberack_scene(seed, index, config, rack)
@@ -55,10 +58,9 @@ def simulated_scan(out_dir: str | Path, seed: int, index: int = 0, config: TubeR
             view = trs.view_at(xy, f"local/v{k:02d}", k, T_world_rack)
             arm.move_to(np.append(xy, 0.0))
             cap = capture(renderer, view, sensor, trs.config.render, rng)
-            vgt = trs.view_ground_truth(view, cap.instance_ids)
-            write_capture(cap, out / view.name, {"covers": [list(s) for s in covers], "checks": [list(s) for s in chk],
-                                                  **vgt})
-            gt["views"][view.name] = vgt
+            # The plan goes into the view's meta.json (a robot knows it); ground truth goes into gt.json only.
+            write_capture(cap, out / view.name, {"covers": [list(s) for s in covers], "checks": [list(s) for s in chk]})
+            gt["views"][view.name] = trs.view_ground_truth(view, cap.instance_ids)
         summary.update(views=len(plan.centers_rack), motion_s=round(arm.elapsed_s, 3), plan=plan.to_json())
     rack.to_yaml(out / "rack.yaml")
     (out / "gt.json").write_text(json.dumps(gt, indent=1) + "\n")

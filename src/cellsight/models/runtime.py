@@ -3,8 +3,11 @@
 from __future__ import annotations
 
 import os
-from functools import lru_cache
+import threading
+from collections import OrderedDict
+from collections.abc import Callable, Hashable
 from pathlib import Path
+from typing import Any, TypeVar
 
 import numpy as np
 
@@ -38,7 +41,38 @@ class OnnxModel:
         return self.session.run(None, {self.input_name: np.ascontiguousarray(x, dtype=np.float32)})[0]
 
 
-@lru_cache(maxsize=8)
+T = TypeVar("T")
+
+#: Loaded models kept per process (ONNX sessions, their wrappers): enough for every cell's models at once.
+CACHE_SIZE = 16
+_CACHE: OrderedDict[tuple[str, Hashable], Any] = OrderedDict()
+_LOCK = threading.Lock()
+
+
+def cached_model(kind: str, key: Hashable, load: Callable[[], T]) -> T:
+    """The one model cache: ``load()`` once per (``kind``, ``key``) and process, least recently used dropped past
+    ``CACHE_SIZE``. Paths in keys should be resolved by the caller so two spellings share one session. A load that
+    raises caches nothing."""
+    k = (kind, key)
+    with _LOCK:
+        if k in _CACHE:
+            _CACHE.move_to_end(k)
+            return _CACHE[k]
+    model = load()
+    with _LOCK:
+        _CACHE[k] = model
+        _CACHE.move_to_end(k)
+        while len(_CACHE) > CACHE_SIZE:
+            _CACHE.popitem(last=False)
+    return model
+
+
+def clear_cache() -> None:
+    """Forget every loaded model (tests; a long-running process after its model files changed)."""
+    with _LOCK:
+        _CACHE.clear()
+
+
 def shipped(name: str) -> OnnxModel:
     """A model shipped in ``cellsight/models/<name>`` (cached per process)."""
-    return OnnxModel(MODELS_DIR / name)
+    return cached_model("onnx", str(MODELS_DIR / name), lambda: OnnxModel(MODELS_DIR / name))

@@ -7,6 +7,12 @@ observation (scan id, slot, feature) is stored, so prototypes can be recomputed,
 Safety: WAL journal, one transaction per logical change (``BEGIN IMMEDIATE``: a scan's new types and observations
 land together or not at all), ``busy_timeout`` so two processes can share a library, foreign keys on. A process
 killed mid-write loses at most the transaction in flight.
+
+Integrity: a library carries SQLite's ``application_id`` (``APPLICATION_ID``, "CSLT") and a schema version in its
+``meta`` table. An existing file is inspected read-only before anything is written: a foreign SQLite file, a newer
+schema or a damaged file (``PRAGMA quick_check``) is refused and left exactly as it was. ``backup`` / ``restore`` /
+``check`` (``cellsight types backup|restore|check``) use SQLite's online backup, so a copy is consistent even while
+another process writes.
 """
 
 from __future__ import annotations
@@ -15,7 +21,7 @@ import os
 import sqlite3
 import time
 from collections.abc import Iterator, Sequence
-from contextlib import contextmanager
+from contextlib import closing, contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -24,6 +30,9 @@ import numpy as np
 from cellsight.core.errors import InputError, UsageError
 
 SCHEMA_VERSION = "1"
+#: SQLite ``PRAGMA application_id`` of our libraries: "CSLT" as a big-endian 32-bit integer.
+APPLICATION_ID = 0x43534C54
+_OUR_TABLES = {"meta", "types", "observations", "sqlite_sequence"}
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
 CREATE TABLE IF NOT EXISTS types (
@@ -90,6 +99,9 @@ class TypeLibrary:
             raise InputError(f"{p}: no such type library")
         if p.exists() and p.is_dir():
             raise InputError(f"{p}: is a folder, expected a library file")
+        existing = p.is_file() and p.stat().st_size > 0
+        if existing:
+            inspect_library(p)  # read-only: a foreign, newer or damaged file is refused untouched
         p.parent.mkdir(parents=True, exist_ok=True)
         try:
             self.conn = sqlite3.connect(str(p), timeout=timeout_s, isolation_level=None)
@@ -102,6 +114,7 @@ class TypeLibrary:
                     self.conn.execute(stmt)
                 self.conn.execute("INSERT OR IGNORE INTO meta(key, value) VALUES ('schema_version', ?)",
                                   (SCHEMA_VERSION,))
+                self.conn.execute(f"PRAGMA application_id={APPLICATION_ID}")
         except sqlite3.DatabaseError as e:
             raise InputError(f"{p}: not a cellsight type library ({e})") from None
         v = self.conn.execute("SELECT value FROM meta WHERE key='schema_version'").fetchone()
@@ -148,7 +161,11 @@ class TypeLibrary:
 
     # ------------------------------------------------------------------ reading
     def _row(self, r: tuple) -> TubeType:
-        proto = np.frombuffer(r[2], np.float32).copy()
+        blob = r[2]
+        if not isinstance(blob, bytes) or len(blob) == 0 or len(blob) % 4:
+            raise InputError(f"{self.path}: type {r[0]}'s prototype is damaged ({type(blob).__name__} of "
+                             f"{len(blob) if isinstance(blob, bytes) else '?'} bytes); {RECOVER}")
+        proto = np.frombuffer(blob, np.float32).copy()
         return TubeType(int(r[0]), r[1], proto, float(r[3]), int(r[4]), r[5], r[6])
 
     def types(self) -> list[TubeType]:
@@ -165,6 +182,10 @@ class TypeLibrary:
 
     def observations(self, type_id: int) -> np.ndarray:
         rows = self.conn.execute("SELECT feature FROM observations WHERE type_id=? ORDER BY id", (type_id,)).fetchall()
+        if any(not isinstance(r[0], bytes) or len(r[0]) % 4 for r in rows):
+            raise InputError(f"{self.path}: an observation of type {type_id} is damaged; {RECOVER}")
+        if len({len(r[0]) for r in rows}) > 1:
+            raise InputError(f"{self.path}: observations of type {type_id} differ in length; {RECOVER}")
         return np.array([np.frombuffer(r[0], np.float32) for r in rows], np.float32)
 
     # ------------------------------------------------------------------ writing
@@ -233,6 +254,100 @@ class TypeLibrary:
         self.get(type_id)
         with self._tx() as c:
             c.execute("DELETE FROM types WHERE id=?", (type_id,))
+
+
+RECOVER = "restore a backup (`cellsight types restore BACKUP --library FILE`) or start a new library"
+
+
+def inspect_library(path: Path) -> dict[str, object]:
+    """Read-only look at an existing file: refuses (InputError) a file that is not SQLite, a foreign SQLite file, a
+    library of a newer schema, or a damaged one; returns {"schema", "types", "observations"} for ours. Legacy
+    libraries (from before the application id) are recognised by their tables and schema key."""
+    uri = f"{path.resolve().as_uri()}?mode=ro"
+    try:
+        conn = sqlite3.connect(uri, uri=True, timeout=30.0)
+    except sqlite3.Error as e:
+        raise InputError(f"{path}: cannot open ({e})") from None
+    try:
+        try:
+            app_id = conn.execute("PRAGMA application_id").fetchone()[0]
+            tables = {r[0] for r in conn.execute("SELECT name FROM sqlite_master WHERE type='table'")}
+        except sqlite3.DatabaseError as e:
+            raise InputError(f"{path}: not a cellsight type library ({e})") from None
+        if app_id not in (0, APPLICATION_ID) or (app_id == 0 and tables and not tables <= _OUR_TABLES):
+            extra = sorted(tables - _OUR_TABLES)[:3]
+            raise InputError(f"{path}: not a cellsight type library (another application's SQLite file"
+                             f"{', tables ' + ', '.join(extra) if extra else ''}); it was left unchanged")
+        if not tables:
+            return {"schema": None, "types": 0, "observations": 0}
+        try:
+            check = [r[0] for r in conn.execute("PRAGMA quick_check")]
+            v = conn.execute("SELECT value FROM meta WHERE key='schema_version'").fetchone()
+            n_types = conn.execute("SELECT COUNT(*) FROM types").fetchone()[0]
+            n_obs = conn.execute("SELECT COUNT(*) FROM observations").fetchone()[0]
+        except sqlite3.DatabaseError as e:
+            raise InputError(f"{path}: the library is damaged ({e}); {RECOVER}") from None
+        if check != ["ok"]:
+            raise InputError(f"{path}: the library is damaged ({check[0]}); {RECOVER}")
+        if v is None:
+            raise InputError(f"{path}: not a cellsight type library (no schema version); it was left unchanged")
+        if v[0] != SCHEMA_VERSION:
+            newer = v[0].isdigit() and int(v[0]) > int(SCHEMA_VERSION)
+            raise InputError(f"{path}: library schema {v[0]} is {'newer than this cellsight' if newer else 'unknown'}"
+                             f" (expected {SCHEMA_VERSION}); it was left unchanged")
+        return {"schema": v[0], "types": int(n_types), "observations": int(n_obs)}
+    finally:
+        conn.close()
+
+
+def backup_library(src: str | os.PathLike[str], dst: str | os.PathLike[str]) -> dict[str, object]:
+    """Consistent copy of library ``src`` to ``dst`` (SQLite online backup into a temp file beside ``dst``, checked,
+    then renamed over it). ``dst`` must not be ``src``. Returns the copy's ``inspect_library`` summary."""
+    s, d = Path(src), Path(dst)
+    if not s.is_file():
+        raise InputError(f"{s}: no such type library")
+    if d.exists() and (d.is_dir() or d.resolve() == s.resolve()):
+        raise UsageError(f"{d}: the backup must be a new file, not {'a folder' if d.is_dir() else 'the library'}")
+    inspect_library(s)
+    d.parent.mkdir(parents=True, exist_ok=True)
+    tmp = d.with_name(f".{d.name}.{os.getpid()}.tmp")
+    try:
+        with closing(sqlite3.connect(f"{s.resolve().as_uri()}?mode=ro", uri=True, timeout=30.0)) as a, \
+                closing(sqlite3.connect(str(tmp))) as b:
+            a.backup(b)
+            b.execute("PRAGMA journal_mode=DELETE")  # a backup is one self-contained file
+        info = inspect_library(tmp)
+        os.replace(tmp, d)
+    finally:
+        for f in (tmp, Path(f"{tmp}-wal"), Path(f"{tmp}-shm")):
+            f.unlink(missing_ok=True)
+    return info
+
+
+def restore_library(backup: str | os.PathLike[str], library: str | os.PathLike[str]) -> dict[str, object]:
+    """Replace ``library`` with the checked backup ``backup`` in one transaction (SQLite online backup into the
+    library: readers see the old or the new content, never a mix). A damaged or foreign library file is replaced
+    whole. Returns the restored summary."""
+    b, lib = Path(backup), Path(library)
+    if not b.is_file():
+        raise InputError(f"{b}: no such backup")
+    if lib.exists() and lib.resolve() == b.resolve():
+        raise UsageError("the backup and the library are the same file")
+    info = inspect_library(b)
+    try:
+        healthy = lib.is_file() and lib.stat().st_size > 0 and inspect_library(lib) is not None
+    except InputError:
+        healthy = False
+    if healthy:
+        with closing(sqlite3.connect(f"{b.resolve().as_uri()}?mode=ro", uri=True)) as src, \
+                closing(sqlite3.connect(str(lib), timeout=30.0)) as dst:
+            src.backup(dst)
+        return info
+    backup_library(b, lib.with_name(lib.name + ".restoring"))  # a checked copy beside it, then swapped in
+    for suffix in ("-wal", "-shm"):
+        Path(str(lib) + suffix).unlink(missing_ok=True)
+    os.replace(lib.with_name(lib.name + ".restoring"), lib)
+    return info
 
 
 def _statements() -> list[str]:

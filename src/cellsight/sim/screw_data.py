@@ -21,6 +21,7 @@ from cellsight.cells.disassembly.screws import (
 )
 from cellsight.core.camera import CameraIntrinsics
 from cellsight.core.frame import RGBDFrame, load_frame
+from cellsight.core.geometry import project_points
 
 SCREW_STAGES = ("pcb", "lid_on", "lid_off")
 
@@ -34,8 +35,8 @@ def gt_screws_px(gt: dict[str, Any], K: CameraIntrinsics, T_world_camera: np.nda
         if visible is not None and s["id"] not in visible:
             continue
         p = T_cw[:3, :3] @ np.array(s["center_world_m"]) + T_cw[:3, 3]
-        u, v = K.fx * p[0] / p[2] + K.cx, K.fy * p[1] / p[2] + K.cy
-        out.append((u, v, s["head_diameter_mm"] / 2000 * (K.fx + K.fy) / 2 / p[2]))
+        uv, _ = project_points(p[None], K)
+        out.append((uv[0, 0], uv[0, 1], s["head_diameter_mm"] / 2000 * (K.fx + K.fy) / 2 / p[2]))
     return np.array(out, float).reshape(-1, 3)
 
 

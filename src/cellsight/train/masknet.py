@@ -14,6 +14,7 @@ import math
 import time
 import warnings
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -149,6 +150,154 @@ def export_onnx(model: Any, cfg: MaskNetConfig, path: Path) -> None:
                           output_names=["cls", "boxes", "coef", "protos"], opset_version=17, dynamo=False)
 
 
+@dataclass(frozen=True)
+class _Run:
+    """The settings of one ``train`` call (its arguments, see there)."""
+
+    out: Path
+    n_train: int
+    n_val: int
+    epochs: int
+    batch: int
+    lr0: float
+    lrf: float
+    momentum: float
+    weight_decay: float
+    seed: int
+    data_dirs: list[Path] | None
+    time_limit_min: float | None
+    layers: tuple[int, int]
+    train_seed: int
+    sim_data: Path | None
+    init: Path | None
+    command: str | None
+
+
+@dataclass(frozen=True)
+class Schedule:
+    """Optimiser steps of a run: ``steps_per_epoch`` batches of ``batch`` frames per epoch, ``total`` in all,
+    ``warmup`` of them warming up; the learning rate at a step is ``lr_at`` (also annealed by elapsed time with
+    ``time_limit_min``)."""
+
+    steps_per_epoch: int
+    batch: int
+    total: int
+    warmup: int
+    lr0: float
+    lrf: float
+    time_limit_min: float | None = None
+
+    @classmethod
+    def of(cls, n_frames: int, epochs: int, batch: int, lr0: float, lrf: float,
+           time_limit_min: float | None = None) -> Schedule:
+        steps_per_epoch = n_frames // batch
+        if steps_per_epoch < 1:
+            raise UsageError(f"{n_frames} training frames are fewer than one batch of {batch}")
+        total = epochs * steps_per_epoch
+        return cls(steps_per_epoch, batch, total, min(max(steps_per_epoch, 50), total // 5), lr0, lrf, time_limit_min)
+
+    def time_frac(self, elapsed_s: float) -> float:
+        """Share of the time budget spent (0 without one)."""
+        return elapsed_s / (self.time_limit_min * 60) if self.time_limit_min else 0.0
+
+    def lr(self, step: int, time_frac: float = 0.0) -> float:
+        return lr_at(step, self.total, self.warmup, self.lr0, self.lrf, time_frac)
+
+
+def _resolve_config(config: str | MaskNetConfig, init: Path | None, preset: ClassPreset
+                    ) -> tuple[MaskNetConfig, dict[str, Any] | None]:
+    """The model configuration (that of the ``init`` checkpoint when fine-tuning) with ``preset``'s classes, and the
+    loaded ``init`` checkpoint."""
+    cfg = get_config(config) if isinstance(config, str) else config
+    init_state = None
+    if init is not None:
+        init_state = _load_checkpoint(Path(init))
+        cfg = MaskNetConfig.from_dict(init_state["config"])
+    if cfg.class_names != preset.names:
+        cfg = cfg.with_(class_names=preset.names)
+    return cfg, init_state
+
+
+def _frames(r: _Run, progress: Callable | None) -> tuple[list[Path], list[Path]]:
+    """(training, validation) frame folders: the last 10 % of ``data_dirs``' frames validate; else simulated."""
+    if r.data_dirs:
+        frames = find_frames(r.data_dirs)
+        if len(frames) < 2:
+            raise InputError(f"{', '.join(map(str, r.data_dirs))}: fewer than 2 labelled frame folders")
+        n_va = max(1, len(frames) // 10)
+        return frames[:-n_va], frames[-n_va:]
+    sim_root = Path(r.sim_data) if r.sim_data else r.out / "data"
+    return (simulate_pallets(sim_root / "train", r.n_train, r.train_seed, layers=r.layers, progress=progress),
+            simulate_pallets(sim_root / "val", r.n_val, VAL_SEED, layers=r.layers, progress=progress))
+
+
+def _build_model(cfg: MaskNetConfig, init_state: dict[str, Any] | None, init: Path | None, log: Callable) -> Any:
+    """A fresh model (torch-seeded), with the ``init`` checkpoint's weights when fine-tuning."""
+    from cellsight.segment.masknet.model import build_masknet
+
+    model = build_masknet(cfg)
+    if init_state is not None:
+        try:
+            model.load_state_dict(init_state["model"])
+        except RuntimeError:
+            raise UsageError(f"{init}: its weights do not fit a {cfg.name} model with classes {cfg.class_names} "
+                             "(fine-tune with the classes it was trained on)") from None
+        log(f"fine-tuning from {init} (config {cfg.name}, trained {init_state.get('epoch', '?')} epochs)")
+    return model
+
+
+def _resume(ckpt: Path, model: Any, opt: Any, log: Callable) -> tuple[int, list[dict[str, Any]]]:
+    """(epochs done, history) of ``ckpt``, its weights and optimiser state loaded into ``model`` and ``opt``."""
+    import torch
+
+    state = torch.load(ckpt, weights_only=False)
+    model.load_state_dict(state["model"])
+    opt.load_state_dict(state["opt"])
+    log(f"resumed from {ckpt} after epoch {state['epoch']}")
+    return state["epoch"], state["history"]
+
+
+def _train_epoch(model: Any, opt: Any, ds: InstanceDataset, cfg: MaskNetConfig, sch: Schedule, ep: int, seed: int,
+                 train_s: float, progress: Callable | None, epochs: int) -> tuple[dict[str, float], int, float]:
+    """One epoch of SGD in a seeded order (``train_s``: training seconds before it, for the time budget);
+    returns (summed loss parts, steps done, seconds)."""
+    import torch
+
+    from cellsight.segment.masknet.loss import masknet_loss
+
+    model.train()
+    order = np.random.default_rng([seed, ep]).permutation(len(ds))
+    te = time.time()
+    sums: dict[str, float] = {}
+    done = 0
+    it = range(sch.steps_per_epoch)
+    it = it if progress is None else progress(it, sch.steps_per_epoch, f"epoch {ep + 1}/{epochs}")
+    for step in it:
+        tf = sch.time_frac(train_s + time.time() - te)
+        if tf >= 1.0:
+            break
+        for grp in opt.param_groups:
+            grp["lr"] = sch.lr(ep * sch.steps_per_epoch + step, tf)
+        idx = order[step * sch.batch:(step + 1) * sch.batch]
+        rgb, xyz, targets = to_batch([ds.sample(int(i), ep) for i in idx], cfg)
+        loss, parts = masknet_loss(cfg, model(rgb, xyz), model.points, targets)
+        opt.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
+        opt.step()
+        for k, v in parts.items():
+            sums[k] = sums.get(k, 0.0) + v
+        done += 1
+    return sums, done, time.time() - te
+
+
+def _epoch_row(ep: int, done: int, sums: dict[str, float], val: dict[str, float], lr: float, dt: float
+               ) -> dict[str, Any]:
+    """The history entry of epoch ``ep`` (0-based): mean loss parts over its ``done`` steps, validation, lr, time."""
+    return {"epoch": ep + 1, "steps": done, **{k: round(v / done, 4) for k, v in sums.items()}, **val,
+            "lr": round(lr, 6), "time_s": round(dt, 1)}
+
+
 def train(out_dir: str | Path, config: str | MaskNetConfig = "lite", n_train: int = 320, n_val: int = 24,
           epochs: int = 12, batch: int = 8, lr0: float = 0.01, lrf: float = 0.0001, momentum: float = 0.937,
           weight_decay: float = 5e-4, seed: int = 0, data_dirs: list[Path] | None = None,
@@ -166,93 +315,32 @@ def train(out_dir: str | Path, config: str | MaskNetConfig = "lite", n_train: in
     import torch
 
     from cellsight.segment.masknet.infer import DecodeConfig
-    from cellsight.segment.masknet.loss import masknet_loss
-    from cellsight.segment.masknet.model import build_masknet, count_parameters
     from cellsight.segment.metrics import f1_score
 
-    cfg = get_config(config) if isinstance(config, str) else config
-    init_state = None
-    if init is not None:
-        init_state = _load_checkpoint(Path(init))
-        cfg = MaskNetConfig.from_dict(init_state["config"])
-    if cfg.class_names != preset.names:
-        cfg = cfg.with_(class_names=preset.names)
+    r = _Run(Path(out_dir), n_train, n_val, epochs, batch, lr0, lrf, momentum, weight_decay, seed, data_dirs,
+             time_limit_min, layers, train_seed, sim_data, init, command)
+    cfg, init_state = _resolve_config(config, init, preset)
     torch.manual_seed(seed)
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    r.out.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
-    if data_dirs:
-        frames = find_frames(data_dirs)
-        if len(frames) < 2:
-            raise InputError(f"{', '.join(map(str, data_dirs))}: fewer than 2 labelled frame folders")
-        n_va = max(1, len(frames) // 10)
-        tr_frames, va_frames = frames[:-n_va], frames[-n_va:]
-    else:
-        sim_root = Path(sim_data) if sim_data else out / "data"
-        tr_frames = simulate_pallets(sim_root / "train", n_train, train_seed, layers=layers, progress=progress)
-        va_frames = simulate_pallets(sim_root / "val", n_val, VAL_SEED, layers=layers, progress=progress)
+    tr_frames, va_frames = _frames(r, progress)
     t_data = time.time() - t0
     ds = InstanceDataset(tr_frames, preset.class_map, size=cfg.input_size, augment=True, seed=seed, cache=True)
     va = InstanceDataset(va_frames, preset.class_map, size=cfg.input_size, augment=False, cache=True)
     log(f"{len(ds)} training frames, {len(va)} validation frames; config {cfg.name}")
-
-    model = build_masknet(cfg)
-    if init_state is not None:
-        try:
-            model.load_state_dict(init_state["model"])
-        except RuntimeError:
-            raise UsageError(f"{init}: its weights do not fit a {cfg.name} model with classes {cfg.class_names} "
-                             "(fine-tune with the classes it was trained on)") from None
-        log(f"fine-tuning from {init} (config {cfg.name}, trained {init_state.get('epoch', '?')} epochs)")
+    model = _build_model(cfg, init_state, init, log)
     opt = torch.optim.SGD(param_groups(model, weight_decay), lr=lr0, momentum=momentum, nesterov=True)
-    steps_per_epoch = len(ds) // batch
-    if steps_per_epoch < 1:
-        raise UsageError(f"{len(ds)} training frames are fewer than one batch of {batch}")
-    total = epochs * steps_per_epoch
-    warmup = min(max(steps_per_epoch, 50), total // 5)
-    start_epoch, history = 0, []
-    ckpt = out / "checkpoint.pt"
-    if resume and ckpt.is_file():
-        state = torch.load(ckpt, weights_only=False)
-        model.load_state_dict(state["model"])
-        opt.load_state_dict(state["opt"])
-        start_epoch, history = state["epoch"], state["history"]
-        log(f"resumed from {ckpt} after epoch {start_epoch}")
+    sch = Schedule.of(len(ds), epochs, batch, lr0, lrf, time_limit_min)
+    ckpt = r.out / "checkpoint.pt"
+    start_epoch, history = _resume(ckpt, model, opt, log) if resume and ckpt.is_file() else (0, [])
     train_s = sum(h.get("time_s", 0.0) for h in history)
-    points = model.points
     for ep in range(start_epoch, epochs):
-        model.train()
-        order = np.random.default_rng([seed, ep]).permutation(len(ds))
-        te = time.time()
-        sums: dict[str, float] = {}
-        done = 0
-        it = range(steps_per_epoch)
-        it = it if progress is None else progress(it, steps_per_epoch, f"epoch {ep + 1}/{epochs}")
-        for step in it:
-            g = ep * steps_per_epoch + step
-            tf = (train_s + time.time() - te) / (time_limit_min * 60) if time_limit_min else 0.0
-            if tf >= 1.0:
-                break
-            for grp in opt.param_groups:
-                grp["lr"] = lr_at(g, total, warmup, lr0, lrf, tf)
-            idx = order[step * batch:(step + 1) * batch]
-            rgb, xyz, targets = to_batch([ds.sample(int(i), ep) for i in idx], cfg)
-            loss, parts = masknet_loss(cfg, model(rgb, xyz), points, targets)
-            opt.zero_grad()
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
-            opt.step()
-            for k, v in parts.items():
-                sums[k] = sums.get(k, 0.0) + v
-            done += 1
+        sums, done, dt = _train_epoch(model, opt, ds, cfg, sch, ep, seed, train_s, progress, epochs)
         if not done:
             break
-        dt = time.time() - te
         train_s += dt
-        # validation F1 at IoU 0.6 (the benchmark's matching)
-        val = _validate(model, va, cfg, DecodeConfig(), f1_score)
-        h = {"epoch": ep + 1, "steps": done, **{k: round(v / done, 4) for k, v in sums.items()}, **val,
-             "lr": round(opt.param_groups[0]["lr"], 6), "time_s": round(dt, 1)}
+        val = _validate(model, va, cfg, DecodeConfig(), f1_score)  # F1 at IoU 0.6 (the benchmark's matching)
+        h = _epoch_row(ep, done, sums, val, opt.param_groups[0]["lr"], dt)
         history.append(h)
         log(f"epoch {ep + 1}/{epochs}: loss cls {h['cls']:.3f} box {h['box']:.3f} mask {h['mask']:.3f}, "
             f"val F1 {val['val_f1']:.3f} mean IoU {val['val_mean_iou']:.3f} ({dt:.0f} s)")
@@ -261,27 +349,39 @@ def train(out_dir: str | Path, config: str | MaskNetConfig = "lite", n_train: in
         if time_limit_min is not None and train_s >= time_limit_min * 60 and ep + 1 < epochs:
             log(f"time limit of {time_limit_min} min reached after epoch {ep + 1}: stopping early")
             break
+    return _export(r, model, cfg, va, len(ds), init_state, history, t_data, train_s)
 
-    onnx = out / "masknet.onnx"
+
+def _export(r: _Run, model: Any, cfg: MaskNetConfig, va: InstanceDataset, n_train_frames: int,
+            init_state: dict[str, Any] | None, history: list[dict[str, Any]], t_data: float, train_s: float
+            ) -> dict[str, Any]:
+    """ONNX export with its parity check, masknet.json, metrics.json and MODEL_CARD.md; returns the metrics."""
+    import torch
+
+    from cellsight.segment.masknet.infer import DecodeConfig
+    from cellsight.segment.masknet.model import count_parameters
+
+    onnx = r.out / "masknet.onnx"
     export_onnx(model, cfg, onnx)
     parity = _parity(model, cfg, onnx, va.sample(0))
+    sim, init = not r.data_dirs, r.init
     metrics = {
         "config": json.loads(cfg.to_json()), "params": count_parameters(model), "onnx_bytes": onnx.stat().st_size,
-        "onnx_torch_max_abs_diff": parity, "train_frames": len(ds), "val_frames": len(va),
-        "train_seed": train_seed if not data_dirs else None, "val_seed": VAL_SEED if not data_dirs else None,
-        "train_layers": list(layers) if not data_dirs else None, "init": str(init) if init else None,
+        "onnx_torch_max_abs_diff": parity, "train_frames": n_train_frames, "val_frames": len(va),
+        "train_seed": r.train_seed if sim else None, "val_seed": VAL_SEED if sim else None,
+        "train_layers": list(r.layers) if sim else None, "init": str(init) if init else None,
         "init_history": init_state.get("history", []) if init_state else [],
         "init_command": _base_command(Path(init)) if init else None,
-        "data": [str(d) for d in data_dirs] if data_dirs else "simulated pallets", "epochs_run": len(history),
-        "epochs": epochs, "batch": batch, "lr0": lr0, "lrf": lrf, "momentum": momentum,
-        "weight_decay": weight_decay, "seed": seed, "data_s": round(t_data, 1), "train_s": round(train_s, 1),
-        "time_limit_min": time_limit_min, "command": command,
+        "data": [str(d) for d in r.data_dirs] if r.data_dirs else "simulated pallets", "epochs_run": len(history),
+        "epochs": r.epochs, "batch": r.batch, "lr0": r.lr0, "lrf": r.lrf, "momentum": r.momentum,
+        "weight_decay": r.weight_decay, "seed": r.seed, "data_s": round(t_data, 1), "train_s": round(train_s, 1),
+        "time_limit_min": r.time_limit_min, "command": r.command,
         "history": history, "date": time.strftime("%Y-%m-%d"), "torch": torch.__version__,
     }
-    (out / "masknet.json").write_text(json.dumps({"config": metrics["config"],
-                                                  "decode": DecodeConfig().__dict__}, indent=1) + "\n")
-    (out / "metrics.json").write_text(json.dumps(metrics, indent=1) + "\n")
-    write_card(out / "MODEL_CARD.md", metrics)
+    (r.out / "masknet.json").write_text(json.dumps({"config": metrics["config"],
+                                                    "decode": DecodeConfig().__dict__}, indent=1) + "\n")
+    (r.out / "metrics.json").write_text(json.dumps(metrics, indent=1) + "\n")
+    write_card(r.out / "MODEL_CARD.md", metrics)
     return metrics
 
 

@@ -268,6 +268,94 @@ def choose_center_weight(model_dir: Path, scenes: list[Path], weights: tuple[flo
     return float(best), aps
 
 
+def oversampled_index(Y: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+    """(positives, training index, reps): every crop once and the positives (``Y > 0.5``) ``reps`` times in all,
+    ``reps`` bringing them to about half the negatives."""
+    pos = np.flatnonzero(Y > 0.5)
+    reps = max(1, int(round((len(Y) - len(pos)) / max(len(pos), 1) / 2)))  # rebalance: positives x reps
+    return pos, np.concatenate([np.arange(len(Y))] + [pos] * (reps - 1)), reps
+
+
+def _centre_network(out: Path, centers: bool, centers_from: str | Path | None, train_scenes: list[Path],
+                    val_scenes: list[Path], center_epochs: int, seed: int, log: Callable
+                    ) -> tuple[dict[str, Any] | None, Path | None, float]:
+    """(its card entry, the folder holding screw_centers.onnx or None, training seconds) of the heatmap network:
+    trained, reused from ``centers_from`` or, without ``centers``, none (a stale one in ``out`` is removed)."""
+    from cellsight.cells.disassembly.screw_centers import CENTER_MODEL
+
+    if centers and centers_from is not None:  # reuse a trained heatmap network (and its card entry)
+        src = Path(centers_from)
+        if src.resolve() != out.resolve():
+            shutil.copyfile(src / CENTER_MODEL, out / CENTER_MODEL)
+        prev = src / "metrics.json"
+        return (json.loads(prev.read_text()).get("centers") if prev.is_file() else None), out, 0.0
+    if centers:
+        center_metrics = train_centers(out, train_scenes, val_scenes, center_epochs, seed=seed, log=log)
+        return center_metrics, out, center_metrics["train_s"]
+    if (out / CENTER_MODEL).exists():
+        (out / CENTER_MODEL).unlink()  # a stale network would be used by the detector with these classifiers
+    return None, None, 0.0
+
+
+def _train_classifier(kind: str, Xtr: np.ndarray, Ytr: np.ndarray, idx_all: np.ndarray, Xva: np.ndarray,
+                      Yva: np.ndarray, epochs: int, batch: int, lr: float, rng: np.random.Generator,
+                      history: list[dict[str, Any]], log: Callable) -> Any:
+    """Model ``kind`` trained on the augmented crops ``Xtr[idx_all]`` (one-cycle AdamW, BCE); appends one
+    history row per epoch (loss, validation accuracy on the normalised ``Xva``)."""
+    import torch
+
+    model = build_model(kind)
+    opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=1e-4)
+    steps = epochs * ((len(idx_all) + batch - 1) // batch)
+    sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=steps)
+    loss_fn = torch.nn.BCEWithLogitsLoss()
+    for ep in range(epochs):
+        model.train()
+        order = rng.permutation(idx_all)
+        xs = torch.from_numpy(normalise_crops(augment(Xtr[order], rng)))
+        ys = torch.from_numpy(Ytr[order])
+        tot = 0.0
+        for s in range(0, len(order), batch):
+            opt.zero_grad()
+            loss = loss_fn(model(xs[s:s + batch]).reshape(-1), ys[s:s + batch])
+            loss.backward()
+            opt.step()
+            sched.step()
+            tot += float(loss.detach()) * len(ys[s:s + batch])
+        model.eval()
+        with torch.no_grad():
+            pv = torch.sigmoid(model(torch.from_numpy(Xva)).reshape(-1)).numpy()
+        acc = float(((pv >= 0.5) == (Yva > 0.5)).mean())
+        history.append({"model": kind, "epoch": ep + 1, "loss": round(tot / len(order), 5), "val_acc": round(acc, 5)})
+        log(f"cnn {kind} epoch {ep + 1}/{epochs}: loss {tot / len(order):.4f}, val accuracy {acc:.4f}")
+    return model
+
+
+def _export_classifier(model: Any, path: Path, Xva: np.ndarray) -> dict[str, Any]:
+    """ONNX export to ``path``; parity with PyTorch, file size, parameters and the validation probabilities."""
+    import torch
+
+    from cellsight.models.runtime import OnnxModel
+
+    torch.onnx.export(model, torch.from_numpy(Xva[:2]), str(path), input_names=["crop"], output_names=["logit"],
+                      dynamic_axes={"crop": {0: "n"}, "logit": {0: "n"}}, opset_version=17, dynamo=False)
+    with torch.no_grad():
+        ref = model(torch.from_numpy(Xva)).numpy().reshape(-1)
+    got = OnnxModel(path).run(Xva).reshape(-1)
+    return {"parity": float(np.abs(ref - got).max()), "bytes": path.stat().st_size,
+            "params": sum(p.numel() for p in model.parameters()), "val_prob": 1 / (1 + np.exp(-got))}
+
+
+def ensemble_weight(pa: np.ndarray, pb: np.ndarray, y: np.ndarray, grid: np.ndarray | None = None) -> float:
+    """The weight of model "a" in the ensemble's weighted sum: the one of ``grid`` (default 0.2-0.8 in steps of 0.1,
+    so that both models vote: an ensemble, as in the paper, not a model selection) with the least log-loss."""
+    grid = np.linspace(0.2, 0.8, 7) if grid is None else grid
+    eps = 1e-6
+    nll = [float(-np.mean(y * np.log(w * pa + (1 - w) * pb + eps) + (1 - y) * np.log(1 - w * pa - (1 - w) * pb
+                                                                                  + eps))) for w in grid]
+    return float(grid[int(np.argmin(nll))])
+
+
 def train(out_dir: str | Path, n_train: int = 240, n_val: int = 40, epochs: int = 24, batch: int = 128,
           lr: float = 3e-3, seed: int = 0, data_dir: str | Path | None = None, centers: bool = True,
           center_epochs: int = 30, centers_from: str | Path | None = None, progress: Callable | None = None,
@@ -291,78 +379,23 @@ def train(out_dir: str | Path, n_train: int = 240, n_val: int = 40, epochs: int 
     train_scenes = ensure_drives(n_train, TRAIN_SEED, data / "train", progress)
     val_scenes = ensure_drives(n_val, VAL_SEED, data / "val", progress)
     t_render = time.time() - t0
-    center_metrics, center_model, t_centers = None, None, 0.0
-    if centers and centers_from is not None:  # reuse a trained heatmap network (and its card entry)
-        src = Path(centers_from)
-        if src.resolve() != out.resolve():
-            shutil.copyfile(src / CENTER_MODEL, out / CENTER_MODEL)
-        prev = src / "metrics.json"
-        center_metrics = json.loads(prev.read_text()).get("centers") if prev.is_file() else None
-        center_model = out
-    elif centers:
-        center_metrics = train_centers(out, train_scenes, val_scenes, center_epochs, seed=seed, log=log)
-        center_model = out
-        t_centers = center_metrics["train_s"]
-    elif (out / CENTER_MODEL).exists():
-        (out / CENTER_MODEL).unlink()  # a stale network would be used by the detector with these classifiers
+    center_metrics, center_model, t_centers = _centre_network(out, centers, centers_from, train_scenes, val_scenes,
+                                                              center_epochs, seed, log)
     t1 = time.time()
     Xtr, Ytr = generate(train_scenes, center_model)
     Xva, Yva = generate(val_scenes, center_model)
     t_data = t_render + time.time() - t1
     Xva = normalise_crops(Xva)
     rng = np.random.default_rng(seed)
-    pos = np.flatnonzero(Ytr > 0.5)
-    reps = max(1, int(round((len(Ytr) - len(pos)) / max(len(pos), 1) / 2)))  # rebalance: positives x reps
-    idx_all = np.concatenate([np.arange(len(Ytr))] + [pos] * (reps - 1))
+    pos, idx_all, reps = oversampled_index(Ytr)
     log(f"{len(Ytr)} training crops ({len(pos)} screws, oversampled x{reps}), {len(Yva)} validation crops")
-    from cellsight.models.runtime import OnnxModel
-
     models, history = {}, []
-    loss_fn = torch.nn.BCEWithLogitsLoss()
     for kind in ("a", "b"):
-        model = build_model(kind)
-        opt = torch.optim.AdamW(model.parameters(), lr=lr, weight_decay=1e-4)
-        steps = epochs * ((len(idx_all) + batch - 1) // batch)
-        sched = torch.optim.lr_scheduler.OneCycleLR(opt, max_lr=lr, total_steps=steps)
-        for ep in range(epochs):
-            model.train()
-            order = rng.permutation(idx_all)
-            xs = torch.from_numpy(normalise_crops(augment(Xtr[order], rng)))
-            ys = torch.from_numpy(Ytr[order])
-            tot = 0.0
-            for s in range(0, len(order), batch):
-                opt.zero_grad()
-                loss = loss_fn(model(xs[s:s + batch]).reshape(-1), ys[s:s + batch])
-                loss.backward()
-                opt.step()
-                sched.step()
-                tot += float(loss.detach()) * len(ys[s:s + batch])
-            model.eval()
-            with torch.no_grad():
-                pv = torch.sigmoid(model(torch.from_numpy(Xva)).reshape(-1)).numpy()
-            acc = float(((pv >= 0.5) == (Yva > 0.5)).mean())
-            history.append({"model": kind, "epoch": ep + 1, "loss": round(tot / len(order), 5),
-                            "val_acc": round(acc, 5)})
-            log(f"cnn {kind} epoch {ep + 1}/{epochs}: loss {tot / len(order):.4f}, val accuracy {acc:.4f}")
-        path = out / f"screw_cnn_{kind}.onnx"
-        torch.onnx.export(model, torch.from_numpy(Xva[:2]), str(path), input_names=["crop"], output_names=["logit"],
-                          dynamic_axes={"crop": {0: "n"}, "logit": {0: "n"}}, opset_version=17, dynamo=False)
-        with torch.no_grad():
-            ref = model(torch.from_numpy(Xva)).numpy().reshape(-1)
-        got = OnnxModel(path).run(Xva).reshape(-1)
-        models[kind] = {"parity": float(np.abs(ref - got).max()), "bytes": path.stat().st_size,
-                        "params": sum(p.numel() for p in model.parameters()), "val_prob": 1 / (1 + np.exp(-got))}
+        model = _train_classifier(kind, Xtr, Ytr, idx_all, Xva, Yva, epochs, batch, lr, rng, history, log)
+        models[kind] = _export_classifier(model, out / f"screw_cnn_{kind}.onnx", Xva)
     t_train = time.time() - t0 - t_data - t_centers
-    # The ensemble's weighted sum: the weight of model "a" chosen on the validation crops (log-loss), within
-    # 0.2-0.8 so that both models vote (an ensemble, as in the paper, not a model selection).
-    pa, pb = models["a"]["val_prob"], models["b"]["val_prob"]
-    grid = np.linspace(0.2, 0.8, 7)
-    eps = 1e-6
-    nll = [float(-np.mean(Yva * np.log(w * pa + (1 - w) * pb + eps) + (1 - Yva) * np.log(1 - w * pa - (1 - w) * pb
-                                                                                      + eps))) for w in grid]
-    w_a = float(grid[int(np.argmin(nll))])
-    ens = w_a * pa + (1 - w_a) * pb
-    cm = confusion(ens, Yva)
+    w_a = ensemble_weight(models["a"]["val_prob"], models["b"]["val_prob"], Yva)
+    cm = confusion(w_a * models["a"]["val_prob"] + (1 - w_a) * models["b"]["val_prob"], Yva)
     w_c, aps = choose_center_weight(out, val_scenes, (w_a, 1 - w_a)) if centers else (0.0, {})
     if centers:
         log(f"heatmap share of the score {w_c:g} (validation AP@0.5 by share: {aps})")

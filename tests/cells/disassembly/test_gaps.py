@@ -88,7 +88,7 @@ def test_hdbscan_finds_the_same_gaps(bay_tilted):
 
 def test_lid_on_surface_threshold_finds_nothing_where_otsu_invents_gaps(lid_on_d405):
     assert lid_on_d405.gt["gaps"] == []
-    assert detect_gaps(lid_on_d405.rgbd).gaps == []
+    assert len(detect_gaps(lid_on_d405.rgbd).gaps) == 0
     # The paper's threshold splits a unimodal height distribution anyway (why "surface" is the default).
     assert len(detect_gaps(lid_on_d405.rgbd, config=GapConfig(threshold="otsu")).gaps) >= 1
 
@@ -181,7 +181,7 @@ def test_synthetic_pocket_volume_and_centre(block_scene, eye):
 
 
 def test_synthetic_block_without_pocket_has_no_gap(block_scene):
-    assert detect_gaps(depth_frame(block_scene[1], (0.0, -0.05, 0.35))).gaps == []
+    assert len(detect_gaps(depth_frame(block_scene[1], (0.0, -0.05, 0.35))).gaps) == 0
 
 
 # ------------------------------------------------------------------------------------------ step maths
@@ -336,7 +336,7 @@ def test_empty_and_tiny_clouds():
 def test_flat_cloud_has_no_gap():
     rng = np.random.default_rng(0)
     plane = np.column_stack([rng.uniform(-0.1, 0.1, (5000, 2)), rng.normal(0.4, 0.0002, 5000)])
-    assert detect_gaps(points=plane).gaps == []
+    assert len(detect_gaps(points=plane).gaps) == 0
 
 
 @pytest.mark.parametrize("field, value", [("clusterer", "kmeans"), ("threshold", "mean"), ("volume", "voxels"),

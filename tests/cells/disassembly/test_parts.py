@@ -163,6 +163,8 @@ def test_part_centres_in_3d_match_exact_depth(scene):
     P = transform_points(rgbd.T_world_camera, rgbd.xyz()[rgbd.valid_depth()])
     pmap = fit_pixel_map(P, top.intrinsics, top.T_world_camera)
     parts = detect_parts(PartsModel(scene / "top", "rgb", FrameOracle(scene / "top")), top, "top", pmap)
+    assert len(parts) == len(parts.masks) and parts.image == "top"
+    parts = parts.to_json()
     depth = cv2.imread(str(scene / "top" / "depth_gt.png"), cv2.IMREAD_UNCHANGED).astype(np.float32) * 1e-4
     xyz_w = transform_points(top.T_world_camera, backproject_depth(depth, top.intrinsics).reshape(-1, 3))
     errs = {}
@@ -174,7 +176,7 @@ def test_part_centres_in_3d_match_exact_depth(scene):
     assert len(parts) >= 5 and len(errs) == len(parts)
     # The base's walls and floor are partly unseen by the 45-degree camera: its centre is over the part it sees.
     assert errs.pop("base") < 30.0 and max(errs.values()) < 3.0, errs
-    parts = detect_parts(PartsModel(scene / "rgbd", "rgbxyz", FrameOracle(scene / "rgbd")), rgbd, "rgbd")
+    parts = detect_parts(PartsModel(scene / "rgbd", "rgbxyz", FrameOracle(scene / "rgbd")), rgbd, "rgbd").to_json()
     xyz = rgbd.xyz()
     for p in parts:
         m = decode_mask(p["mask"]) & rgbd.valid_depth()

@@ -84,12 +84,12 @@ def test_preprocess_rejects_bad_images():
 
 def test_coco_ap_and_precision_recall_exact():
     gts = [np.array([[10.0, 10.0, 5.0], [50.0, 50.0, 6.0]])]
-    perfect = [S.Screws(gts[0][:, :2].astype(np.float32), gts[0][:, 2].astype(np.float32), np.array([0.9, 0.8]))]
+    perfect = [S.Screws.from_circles(gts[0][:, :2], gts[0][:, 2], np.array([0.9, 0.8]))]
     assert circle_ap50(gts, perfect) == pytest.approx(1.0)
-    half = [S.Screws(gts[0][:1, :2].astype(np.float32), gts[0][:1, 2].astype(np.float32), np.array([0.9]))]
+    half = [S.Screws.from_circles(gts[0][:1, :2], gts[0][:1, 2], np.array([0.9]))]
     p, r, tp, fp, fn = circle_precision_recall(gts, half)
     assert (p, r, tp, fp, fn) == (1.0, 0.5, 1, 0, 1)
-    empty = [S.Screws(np.zeros((0, 2), np.float32), np.zeros(0, np.float32), np.zeros(0, np.float32))]
+    empty = [S.Screws.from_circles(np.zeros((0, 2)), np.zeros(0), np.zeros(0))]
     assert circle_ap50(gts, empty) == 0.0
 
 

@@ -49,7 +49,7 @@ def test_caps_match_ground_truth(scans):
             centre_err.append(e)
             diam_err.append(cap.diameter_mm - gt["cap_diameter_mm"][r][c])
             height_err.append(cap.height_above_rack_mm - (1000 * gt["cap_center_world_m"][r][c][2] - 52.0))
-            assert cap.mask.any() and cap.mask.shape == load_frame(view).shape
+            assert caps.masks[0].any() and caps.masks.shape == (1, *load_frame(view).shape)
             x0, y0, x1, y1 = cap.box_xyxy
             assert 0 <= x0 < x1 <= 640 and 0 <= y0 < y1 <= 480
             u, v = cap.center_px
@@ -74,7 +74,8 @@ def test_a_neighbour_cap_is_not_taken_for_an_empty_slot(scans):
         for dr, dc in ((0, 1), (0, -1), (1, 0), (-1, 0)):
             rr, cc = r + dr, c + dc
             if 0 <= rr < 5 and 0 <= cc < 10 and not occ[rr, cc]:
-                assert extract_caps(load_frame(view), rack, T_wr, [(rr, cc)]) == []
+                caps = extract_caps(load_frame(view), rack, T_wr, [(rr, cc)])
+                assert len(caps) == 0 and caps.masks.shape == (0, *load_frame(view).shape)
                 return
     pytest.skip("no empty neighbour in this scan")
 

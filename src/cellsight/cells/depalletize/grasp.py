@@ -23,7 +23,7 @@ import cv2
 import numpy as np
 
 from cellsight.core.camera import CameraIntrinsics
-from cellsight.core.geometry import pca_oriented_box
+from cellsight.core.geometry import pca_oriented_box, project_points
 
 
 @dataclass(frozen=True)
@@ -88,104 +88,192 @@ def up_from_handeye(T_robot_camera: np.ndarray | None) -> np.ndarray:
     return u / np.linalg.norm(u)
 
 
-def estimate_grasp(xyz: np.ndarray, mask: np.ndarray, K: CameraIntrinsics, up: np.ndarray,
-                   config: GraspConfig = GraspConfig(), box_xyxy: np.ndarray | None = None) -> GraspEstimate:
-    """Grasp of one shaft: ``xyz`` (H, W, 3) camera-frame points (NaN = none), ``mask`` (H, W) bool visible
-    pixels, ``up`` (3,) unit gravity-up in the camera frame; ``box_xyxy`` (4,) the mask's box, if known."""
-    c, H, W = config, mask.shape[0], mask.shape[1]
+@dataclass(frozen=True)
+class CrossSections:
+    """Slices of ``slice_m`` along the axis direction: per point its slice ``b_idx`` (N,), and per slice (ascending
+    index, only slices holding points) the extent across the axis ``tmin``/``tmax``, the mean position along it
+    ``smid``, ``width = tmax - tmin`` and ``ok`` (at least 5 points)."""
+
+    b_idx: np.ndarray
+    tmin: np.ndarray
+    tmax: np.ndarray
+    smid: np.ndarray
+    width: np.ndarray
+    ok: np.ndarray
+
+
+@dataclass(frozen=True)
+class AxisLine:
+    """The shaft's axis in the camera frame: across ``w`` at ``ta + tb * s`` and along ``u`` at ``ha + hb * s`` for
+    the position ``s`` along ``e`` (metres); ``r`` the body radius."""
+
+    e: np.ndarray
+    w: np.ndarray
+    u: np.ndarray
+    ta: float
+    tb: float
+    ha: float
+    hb: float
+    r: float
+
+    def top_height(self, sv: float) -> float:
+        """Height along ``u`` of the body's top line at ``sv``."""
+        return self.ha + self.hb * sv + self.r
+
+    def top(self, sv: float) -> np.ndarray:
+        """(3,) camera-frame point on the body's top line at ``sv``."""
+        return sv * self.e + (self.ta + self.tb * sv) * self.w + (self.ha + self.hb * sv + self.r) * self.u
+
+    def flipped(self) -> AxisLine:
+        """The same line parametrised toward the other end (s -> -s)."""
+        return AxisLine(-self.e, -self.w, self.u, -self.ta, self.tb, self.ha, -self.hb, self.r)
+
+
+def _failed(reason: str, angle: float = float("nan")) -> GraspEstimate:
+    return GraspEstimate(np.full(2, np.nan), angle, np.full(3, np.nan), np.full(3, np.nan), float("nan"),
+                         0.0, 0.0, False, False, False, reason=reason)
+
+
+def _crop(xyz: np.ndarray, mask: np.ndarray, K: CameraIntrinsics, c: GraspConfig, box_xyxy: np.ndarray | None
+          ) -> tuple[np.ndarray, np.ndarray]:
+    """The box of the mask padded by the covered test's ring: (xyz crop (h, w, 3), mask crop (h, w) uint8)."""
+    H, W = mask.shape[0], mask.shape[1]
     if box_xyxy is None:
         vs, us = np.nonzero(mask)
         box_xyxy = np.array([us.min(), vs.min(), us.max() + 1, vs.max() + 1])
     bx0, by0, bx1, by1 = (int(v) for v in box_xyxy)
     pad = int(c.ring_mm / 1000 * K.fx / 0.3) + 2  # ring width at the nearest plausible depth (0.3 m)
     y0, y1, x0, x1 = max(by0 - pad, 0), min(by1 + pad, H), max(bx0 - pad, 0), min(bx1 + pad, W)
-    m = mask[y0:y1, x0:x1].astype(np.uint8)
-    P_all = xyz[y0:y1, x0:x1]
-    zc = float(np.nanmedian(P_all[..., 2][m.astype(bool)][::16]))
-    px_per_m = K.fx / zc if np.isfinite(zc) else K.fx
-    mc = cv2.morphologyEx(cv2.erode(m, _kernel(c.erode_mm, px_per_m)), cv2.MORPH_OPEN, _kernel(c.open_mm, px_per_m))
-    fail = GraspEstimate(np.full(2, np.nan), float("nan"), np.full(3, np.nan), np.full(3, np.nan), float("nan"),
-                         0.0, 0.0, False, False, False)
-    if mc.sum() < 50:
-        fail.reason = "mask too small after erosion and opening"
-        return fail
-    angle = pca_oriented_box(mc[::2, ::2]).angle_deg  # square pixels: subsampling keeps the angle
-    P = P_all[mc.astype(bool)]
-    P = P[np.isfinite(P[:, 2])]
-    if len(P) < 50:
-        fail.reason, fail.angle_deg = "too few depth points on the part", angle
-        return fail
-    P = P[:: max(1, len(P) // c.max_points)].astype(np.float64)
+    return xyz[y0:y1, x0:x1], mask[y0:y1, x0:x1].astype(np.uint8)
+
+
+def _clean_mask(m: np.ndarray, px_per_m: float, c: GraspConfig) -> np.ndarray:
+    """The paper's erosion then opening of a (h, w) uint8 mask, kernels sized in millimetres at ``px_per_m``."""
+    return cv2.morphologyEx(cv2.erode(m, _kernel(c.erode_mm, px_per_m)), cv2.MORPH_OPEN, _kernel(c.open_mm, px_per_m))
+
+
+def horizontal_axes(P: np.ndarray, up: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(u, e, w): unit ``up``, the major direction ``e`` of the (N, 3) points projected on the plane normal to it
+    (PCA; arbitrary sign) and ``w = u x e``."""
     u = np.asarray(up, float) / np.linalg.norm(up)
     Ph = P - np.outer(P @ u, u)
     evals, evecs = np.linalg.eigh(np.cov((Ph - Ph.mean(0)).T))
     e = evecs[:, 2]
     e = e - (e @ u) * u
     e /= np.linalg.norm(e)
-    w = np.cross(u, e)
-    s, t, h = P @ e, P @ w, P @ u
-    # Cross-sections: extent across the axis per slice; body slices have the median width.
-    b_idx = np.floor((s - s.min()) / c.slice_m).astype(np.int64)
+    return u, e, np.cross(u, e)
+
+
+def cross_sections(s: np.ndarray, t: np.ndarray, slice_m: float) -> CrossSections:
+    """Cross-sections of points at ``s`` along the axis and ``t`` across it, ``slice_m`` long from ``s.min()``."""
+    b_idx = np.floor((s - s.min()) / slice_m).astype(np.int64)
     order = np.argsort(b_idx, kind="stable")
     bs, ts, ss = b_idx[order], t[order], s[order]
     starts = np.flatnonzero(np.r_[True, bs[1:] != bs[:-1]])
     tmin, tmax = np.minimum.reduceat(ts, starts), np.maximum.reduceat(ts, starts)
     counts = np.diff(np.r_[starts, len(bs)])
     smid = np.add.reduceat(ss, starts) / counts
-    width = tmax - tmin
-    ok_bins = counts >= 5
-    if ok_bins.sum() < 2:
-        fail.reason, fail.angle_deg = "part too short for an axis fit", angle
-        return fail
+    return CrossSections(b_idx, tmin, tmax, smid, tmax - tmin, counts >= 5)
+
+
+def fit_axis(s: np.ndarray, t: np.ndarray, h: np.ndarray, sec: CrossSections, r: float, body_width_tol: float
+             ) -> tuple[float, float, float, float, float]:
+    """(ta, tb, ha, hb, median body width): the axis across (``t ~ ta + tb s``, mid-points of the body slices) and
+    its height (``h ~ ha + hb s``, body points lowered onto the axis through the circle of radius ``r``)."""
+    ok_bins, width = sec.ok, sec.width
     wmed = float(np.median(width[ok_bins]))
-    body = ok_bins & (np.abs(width - wmed) < c.body_width_tol * wmed)
+    body = ok_bins & (np.abs(width - wmed) < body_width_tol * wmed)
     if body.sum() < 2:
         body = ok_bins
-    ta, tb = _robust_line(smid[body], (tmin[body] + tmax[body]) / 2, 0.002)
-    r = c.radius_m
+    ta, tb = _robust_line(sec.smid[body], (sec.tmin[body] + sec.tmax[body]) / 2, 0.002)
     dt = t - (ta + tb * s)
-    in_body = body[np.searchsorted(np.unique(b_idx), b_idx)] & (np.abs(dt) < 0.7 * r)
+    in_body = body[np.searchsorted(np.unique(sec.b_idx), sec.b_idx)] & (np.abs(dt) < 0.7 * r)
     if in_body.sum() < 10:
         in_body = np.abs(dt) < 0.7 * r
     hc = h[in_body] - np.sqrt(np.maximum(r * r - dt[in_body] ** 2, 0.0))
     ha, hb = _robust_line(s[in_body], hc, 0.002)
-    # Extent along the axis from every visible pixel (the erosion shortened the cleaned mask).
+    return ta, tb, ha, hb, wmed
+
+
+def _visible_extent(P_all: np.ndarray, m: np.ndarray, e: np.ndarray, max_points: int) -> tuple[float, float]:
+    """(s_lo, s_hi) along ``e`` of every visible pixel of the uncleaned mask (0.2 / 99.8 percentiles)."""
     Pr = P_all[m.astype(bool)]
-    Pr = Pr[np.isfinite(Pr[:, 2])][:: max(1, len(Pr) // (4 * c.max_points))].astype(np.float64)
+    Pr = Pr[np.isfinite(Pr[:, 2])][:: max(1, len(Pr) // (4 * max_points))].astype(np.float64)
     sr = Pr @ e
-    s_lo, s_hi = float(np.percentile(sr, 0.2)), float(np.percentile(sr, 99.8))
-    vis_len = s_hi - s_lo
-    # Head end: the wider (T flange) end slice.
-    ends = np.flatnonzero(ok_bins)
-    w_lo, w_hi = float(width[ends[:2]].max()), float(width[ends[-2:]].max())
+    return float(np.percentile(sr, 0.2)), float(np.percentile(sr, 99.8))
+
+
+def head_at_low_end(sec: CrossSections, wmed: float) -> tuple[bool, bool]:
+    """(head found, head at the low-s end): the head is the end whose slices are wider (the T flange)."""
+    ends = np.flatnonzero(sec.ok)
+    w_lo, w_hi = float(sec.width[ends[:2]].max()), float(sec.width[ends[-2:]].max())
     head_found = max(w_lo, w_hi) > 1.2 * wmed and abs(w_lo - w_hi) > 0.2 * wmed
-    if head_found and w_lo > w_hi:
-        e, w, s_lo, s_hi, ta, tb, ha, hb = -e, -w, -s_hi, -s_lo, -ta, tb, ha, -hb
-    top = lambda sv: sv * e + (ta + tb * sv) * w + (ha + hb * sv + r) * u  # noqa: E731
-    s_c = (s_lo + s_hi) / 2
-    full = vis_len
-    L = c.part_length_m
+    return head_found, head_found and w_lo > w_hi
+
+
+def _grasp_centre(xyz: np.ndarray, K: CameraIntrinsics, axis: AxisLine, s_lo: float, s_hi: float, vis_len: float,
+                  L: float | None) -> tuple[float, float]:
+    """(s of the grasp point, full length): the middle of the visible extent ``s_lo..s_hi`` (``vis_len`` long), or,
+    with a known length ``L`` and exactly one end really ending in view, ``L / 2`` from that end."""
+    s_c, full = (s_lo + s_hi) / 2, vis_len
     if L is not None and vis_len < 0.97 * L:
-        real = [_is_real_end(xyz, K, top(sv + sign * 0.015), ha + hb * sv + r, u) for sv, sign in
+        real = [_is_real_end(xyz, K, axis.top(sv + sign * 0.015), axis.top_height(sv), axis.u) for sv, sign in
                 ((s_lo, -1), (s_hi, 1))]
         if real[0] and not real[1]:
             s_c, full = s_lo + L / 2, L
         elif real[1] and not real[0]:
             s_c, full = s_hi - L / 2, L
-    g = top(s_c)
-    uv = np.array([K.fx * g[0] / g[2] + K.cx, K.fy * g[1] / g[2] + K.cy])
-    covered = _covered(P_all, m, px_per_m, e, w, u, (ta, tb), ha + hb * s_c + r, (s_lo, s_hi), c)
+    return s_c, full
+
+
+def estimate_grasp(xyz: np.ndarray, mask: np.ndarray, K: CameraIntrinsics, up: np.ndarray,
+                   config: GraspConfig = GraspConfig(), box_xyxy: np.ndarray | None = None) -> GraspEstimate:
+    """Grasp of one shaft: ``xyz`` (H, W, 3) camera-frame points (NaN = none), ``mask`` (H, W) bool visible
+    pixels, ``up`` (3,) unit gravity-up in the camera frame; ``box_xyxy`` (4,) the mask's box, if known."""
+    c = config
+    P_all, m = _crop(xyz, mask, K, c, box_xyxy)
+    zc = float(np.nanmedian(P_all[..., 2][m.astype(bool)][::16]))
+    px_per_m = K.fx / zc if np.isfinite(zc) else K.fx
+    mc = _clean_mask(m, px_per_m, c)
+    if mc.sum() < 50:
+        return _failed("mask too small after erosion and opening")
+    angle = pca_oriented_box(mc[::2, ::2]).angle_deg  # square pixels: subsampling keeps the angle
+    P = P_all[mc.astype(bool)]
+    P = P[np.isfinite(P[:, 2])]
+    if len(P) < 50:
+        return _failed("too few depth points on the part", angle)
+    P = P[:: max(1, len(P) // c.max_points)].astype(np.float64)
+    u, e, w = horizontal_axes(P, up)
+    s, t, h = P @ e, P @ w, P @ u
+    sec = cross_sections(s, t, c.slice_m)  # body slices have the median width
+    if sec.ok.sum() < 2:
+        return _failed("part too short for an axis fit", angle)
+    ta, tb, ha, hb, wmed = fit_axis(s, t, h, sec, c.radius_m, c.body_width_tol)
+    axis = AxisLine(e, w, u, ta, tb, ha, hb, c.radius_m)
+    s_lo, s_hi = _visible_extent(P_all, m, e, c.max_points)  # the erosion shortened the cleaned mask
+    vis_len = s_hi - s_lo
+    head_found, flip = head_at_low_end(sec, wmed)
+    if flip:
+        axis, s_lo, s_hi = axis.flipped(), -s_hi, -s_lo
+    s_c, full = _grasp_centre(xyz, K, axis, s_lo, s_hi, vis_len, c.part_length_m)
+    g = axis.top(s_c)
+    uv = project_points(g, K)[0][0]
+    top_h = axis.top_height(s_c)
+    covered = _covered(P_all, m, px_per_m, axis.e, axis.w, u, (axis.ta, axis.tb), top_h, (s_lo, s_hi), c)
     border = _cut_by_border(mask, angle)
-    est = GraspEstimate(uv, angle, g, e, float(ha + hb * s_c + r), float(vis_len), float(full), covered, head_found)
-    est.extra = {"axis_tilt_deg": float(np.degrees(np.arctan(hb))), "body_width_m": wmed, "cut_by_border": border}
+    est = GraspEstimate(uv, angle, g, axis.e, float(top_h), float(vis_len), float(full), covered, head_found)
+    est.extra = {"axis_tilt_deg": float(np.degrees(np.arctan(axis.hb))), "body_width_m": wmed, "cut_by_border": border}
     return est
 
 
 def _is_real_end(xyz: np.ndarray, K: CameraIntrinsics, p: np.ndarray, top_h: float, u: np.ndarray) -> bool:
     """Is the shaft really ending before ``p`` (camera frame, just beyond a visible end on its top line)? Yes when
-    the pixel there shows a surface clearly lower than the shaft's top; no when it is outside the image, has no
-    depth or shows something as high (an occluder)."""
-    iu, iv = int(round(K.fx * p[0] / p[2] + K.cx)), int(round(K.fy * p[1] / p[2] + K.cy))
+    the pixel there shows a surface clearly lower than the shaft's top; no when it is outside the image (or behind
+    the camera), has no depth or shows something as high (an occluder)."""
+    uv = project_points(p, K)[0][0]
+    if not np.isfinite(uv).all():
+        return False
+    iu, iv = int(round(uv[0])), int(round(uv[1]))
     if not (2 <= iu < K.width - 2 and 2 <= iv < K.height - 2):
         return False
     q = xyz[iv - 2:iv + 3, iu - 2:iu + 3].reshape(-1, 3)

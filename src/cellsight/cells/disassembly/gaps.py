@@ -17,18 +17,19 @@ What we change (each measured by ``cellsight bench disassembly-gaps``, both swit
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-from typing import Any
+import time
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
 from scipy import ndimage
 from scipy.spatial import ConvexHull, QhullError
 
+from cellsight.cells.disassembly.results import Gap, GapResult, Gaps
 from cellsight.core.camera import CameraIntrinsics
 from cellsight.core.errors import NoDataError, UsageError
 from cellsight.core.frame import RGBDFrame
-from cellsight.core.geometry import fit_plane
+from cellsight.core.geometry import fit_plane, project_points
 from cellsight.pointcloud.cluster import CLUSTERERS, cluster_points
 from cellsight.pointcloud.filters import passthrough, statistical_inliers, voxel_index
 
@@ -63,46 +64,6 @@ class GapConfig:
                             ("volume", self.volume, VOLUMES)):
             if v not in ok:
                 raise UsageError(f"unknown {name} {v!r}; choose one of {', '.join(ok)}")
-
-
-@dataclass
-class Gap:
-    """One gap: centre and axis-aligned bounds in the camera frame (m), volume (cm^3), opening area (mm^2), depth
-    below the surface (mm) and the image pixels of its points (organised input only)."""
-
-    center_camera_m: np.ndarray
-    bounds_camera_m: np.ndarray
-    volume_cm3: float
-    area_mm2: float
-    depth_mm: float
-    n_points: int
-    mask: np.ndarray | None = field(default=None, repr=False)
-
-    def to_json(self, T_world_camera: np.ndarray | None = None) -> dict[str, Any]:
-        d: dict[str, Any] = {
-            "center_camera_m": [round(float(v), 6) for v in self.center_camera_m],
-            "volume_cm3": round(self.volume_cm3, 4),
-            "bounds_camera_m": [[round(float(v), 6) for v in b] for b in self.bounds_camera_m],
-            "area_mm2": round(self.area_mm2, 2), "depth_mm": round(self.depth_mm, 2), "n_points": self.n_points,
-        }
-        if T_world_camera is not None:
-            R, t = T_world_camera[:3, :3], T_world_camera[:3, 3]
-            lo, hi = self.bounds_camera_m
-            c = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])]) @ R.T + t
-            d["center_world_m"] = [round(float(v), 6) for v in R @ self.center_camera_m + t]
-            d["bounds_world_m"] = [[round(float(v), 6) for v in c.min(0)], [round(float(v), 6) for v in c.max(0)]]
-        return d
-
-
-@dataclass
-class GapResult:
-    gaps: list[Gap]
-    surface_height_m: float
-    threshold_height_m: float
-    plane_normal: np.ndarray
-    plane_d: float
-    roi_points: int
-    timing_ms: dict[str, float]
 
 
 # --- steps -------------------------------------------------------------------------------------------------------
@@ -225,14 +186,7 @@ def footprint_volume(points: np.ndarray, normal: np.ndarray, d: float, surface: 
     origin = -d * normal
     P = origin + ga[..., None] * ax[0] + gb[..., None] * ax[1] + surface * normal  # cell centres at surface level
     if opening is not None and K is not None:
-        z = P[..., 2]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            u = np.round(K.fx * P[..., 0] / z + K.cx).astype(np.int64)
-            v = np.round(K.fy * P[..., 1] / z + K.cy).astype(np.int64)
-        ok = (z > 0) & (u >= 0) & (u < K.width) & (v >= 0) & (v < K.height)
-        foot = np.zeros(shape, bool)
-        foot[ok] = opening[v[ok], u[ok]]
-        foot = _grow_far_edge(foot, -lo, d - surface, margin_m, c)
+        foot = _grow_far_edge(_seen_through(P, opening, K), -lo, d - surface, margin_m, c)
     else:
         hull = cv2.convexHull(np.unique(cells, axis=0).astype(np.int32))  # (x, y) = (a, b): img is (b, a)
         img = np.zeros(tuple(shape[::-1]), np.uint8)
@@ -245,6 +199,19 @@ def footprint_volume(points: np.ndarray, normal: np.ndarray, d: float, surface: 
     filled = floor[ia, ib]
     depth = np.clip(surface - filled[foot], 0, None)
     return float(depth.sum() * c * c), float(foot.sum() * c * c), P[foot]
+
+
+def _seen_through(P: np.ndarray, opening: np.ndarray, K: CameraIntrinsics) -> np.ndarray:
+    """(A, B) bool: raster cell centres ``P`` (A, B, 3), camera frame, whose nearest pixel is in ``opening``."""
+    uv, z = project_points(P.reshape(-1, 3), K)
+    with np.errstate(invalid="ignore"):  # NaN pixels (z <= 0) are cast, then dropped by ``ok``
+        u = np.round(uv[:, 0]).astype(np.int64).reshape(P.shape[:-1])
+        v = np.round(uv[:, 1]).astype(np.int64).reshape(P.shape[:-1])
+    z = z.reshape(P.shape[:-1])
+    ok = (z > 0) & (u >= 0) & (u < K.width) & (v >= 0) & (v < K.height)
+    foot = np.zeros(P.shape[:-1], bool)
+    foot[ok] = opening[v[ok], u[ok]]
+    return foot
 
 
 def _grow_far_edge(foot: np.ndarray, cam_raster_m: np.ndarray, cam_height_m: float, margin_m: float,
@@ -310,16 +277,13 @@ def merge_by_opening(labels: np.ndarray, region: np.ndarray) -> np.ndarray:
     return out
 
 
-# --- pipeline -----------------------------------------------------------------------------------------------------
+# --- pipeline steps -----------------------------------------------------------------------------------------------
 
-def detect_gaps(frame: RGBDFrame | None = None, points: np.ndarray | None = None,
-                config: GapConfig | None = None) -> GapResult:
-    """Gaps in an organised depth frame (``frame``) or an unorganised camera-frame cloud (``points`` (N, 3) m)."""
-    import time
-
-    config = config or GapConfig()
-    t0 = time.perf_counter()
-    tm: dict[str, float] = {}
+def gap_cloud(frame: RGBDFrame | None, points: np.ndarray | None
+              ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray]:
+    """The detector's input as (points (N, 3) camera frame m, ``valid`` (H, W) bool: the pixels the points come
+    from, None for a bare cloud; a regular subsample for the support plane: every 4th pixel / 16th point, the same
+    plane in a tenth of the time)."""
     if frame is not None:
         if not frame.has_depth:
             raise NoDataError("gap detection needs depth; this frame has only an image")
@@ -327,124 +291,227 @@ def detect_gaps(frame: RGBDFrame | None = None, points: np.ndarray | None = None
         valid = np.isfinite(xyz[..., 2])
         if not valid.any():
             raise NoDataError("the depth frame has no valid pixel")
-        pts_all = xyz[valid]
-    elif points is None:
+        return xyz[valid], valid, xyz[::4, ::4][valid[::4, ::4]]
+    if points is None:
         raise UsageError("detect_gaps needs a depth frame or a point cloud")
-    else:
-        pts_all = np.asarray(points, np.float64)
-        pts_all = pts_all[np.all(np.isfinite(pts_all), axis=1)]
-        if len(pts_all) < 3:
-            raise NoDataError("the point cloud has fewer than 3 finite points")
-    # The support plane from a regular subsample (every 4th pixel / point): same plane, a tenth of the time.
-    normal, d = support_plane(xyz[::4, ::4][valid[::4, ::4]] if frame is not None else pts_all[::16], config)
-    tm["plane"] = (time.perf_counter() - t0) * 1000
-    hts_all = pts_all @ normal + d
+    pts = np.asarray(points, np.float64)
+    pts = pts[np.all(np.isfinite(pts), axis=1)]
+    if len(pts) < 3:
+        raise NoDataError("the point cloud has fewer than 3 finite points")
+    return pts, None, pts[::16]
+
+
+def cloud_roi(points: np.ndarray, heights: np.ndarray, normal: np.ndarray, config: GapConfig) -> np.ndarray:
+    """(N,) bool for a bare cloud: the points whose plane coordinates fall inside the convex hull of the largest
+    DBSCAN cluster (4 mm voxels) standing ``object_min_height_m`` above the support plane; all when none does."""
+    above = heights > config.object_min_height_m
+    cent, inv = voxel_index(points[above], 0.004)
+    lab = cluster_points(cent, "dbscan", eps=0.0065, min_points=3)
+    if not (lab >= 0).any():
+        return np.ones(len(points), bool)
+    best = np.bincount(lab[lab >= 0]).argmax()
+    obj = points[above][lab[inv] == best]
+    ax = plane_axes(normal)
+    return in_hull_2d(points @ ax.T, obj @ ax.T)
+
+
+def object_roi(points: np.ndarray, heights: np.ndarray, normal: np.ndarray, valid: np.ndarray | None,
+               config: GapConfig) -> np.ndarray:
+    """(N,) bool: the object's points. The paper's passthrough box when ``config.roi_camera_m`` is set, else
+    ``auto_roi`` on the height image (all points when nothing stands above the plane), ``cloud_roi`` without one."""
     if config.roi_camera_m is not None:
-        roi = passthrough(pts_all, config.roi_camera_m)
-    elif frame is not None:
-        himg = np.full(valid.shape, np.nan, np.float32)
-        himg[valid] = hts_all
-        roi_img = auto_roi(himg, config)
-        roi = roi_img[valid]
-        if not roi.any():  # nothing stands above the dominant plane: the object fills the view
-            roi = np.ones(len(pts_all), bool)
+        return passthrough(points, config.roi_camera_m)
+    if valid is None:
+        return cloud_roi(points, heights, normal, config)
+    himg = np.full(valid.shape, np.nan, np.float32)
+    himg[valid] = heights
+    roi = auto_roi(himg, config)[valid]
+    if not roi.any():  # nothing stands above the dominant plane: the object fills the view
+        return np.ones(len(points), bool)
+    return roi
+
+
+def remove_outliers(points: np.ndarray, idx: np.ndarray, config: GapConfig
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Statistical outlier removal on the voxel centroids of ``points[idx]`` (one vote per voxel keeps Open3D's
+    kNN cheap), mapped back to the points. Returns (kept indices into ``points``, their voxel (n,), voxel
+    centroids (V, 3), kept voxels (V,) bool)."""
+    cent, inv = voxel_index(points[idx], config.voxel_m)
+    keep_vox = statistical_inliers(cent, config.outlier_neighbors, config.outlier_std_ratio)
+    return idx[keep_vox[inv]], inv[keep_vox[inv]], cent, keep_vox
+
+
+def surface_and_threshold(h: np.ndarray, ab: np.ndarray, config: GapConfig) -> tuple[float, float]:
+    """(surface level, gap threshold) in heights above the support plane (m) of the kept points ``h`` (n,) with
+    plane coordinates ``ab`` (n, 2). "surface": the level of the rim band (of all points when the band holds 50
+    or fewer), threshold ``min_depth_m`` below it; "otsu" (paper): Otsu's split, surface = median above it."""
+    if config.threshold == "surface":
+        band = rim_band(ab)
+        surface = surface_level(h[band], min_share=0.25) if band.sum() > 50 else surface_level(h)
+        return surface, surface - config.min_depth_m
+    split = otsu_height(h)
+    return float(np.median(h[h > split])), split
+
+
+def gap_voxels(h: np.ndarray, inside: np.ndarray, inv: np.ndarray, keep_vox: np.ndarray, thr: float
+               ) -> np.ndarray:
+    """Indices of the voxels that are gap candidates: mean height below ``thr``, kept by the outlier removal and
+    mostly (> 50 % of their points) ``inside`` the top surface's footprint. ``inv`` (n,): each point's voxel."""
+    n_vox = len(keep_vox)
+    cnt = np.maximum(np.bincount(inv, minlength=n_vox), 1)
+    vox_h = np.bincount(inv, weights=h, minlength=n_vox) / cnt
+    vox_in = np.bincount(inv, weights=inside, minlength=n_vox) / cnt > 0.5
+    return np.flatnonzero((vox_h < thr) & keep_vox & vox_in)
+
+
+def cluster_footprint(ab: np.ndarray, config: GapConfig) -> np.ndarray:
+    """Labels (M,) for points with plane coordinates ``ab`` (M, 2): their ``voxel_m`` footprint cells are
+    clustered once each (walls stack many voxels on one cell), every point takes its cell's label."""
+    ij = np.floor(ab / config.voxel_m).astype(np.int64).reshape(-1, 2)
+    rel = ij - (ij.min(0) if len(ij) else 0)
+    key = rel[:, 0] * (int(rel[:, 1].max()) + 1 if len(rel) else 1) + rel[:, 1]  # 1-D keys: a fast unique
+    _, first, cell_of = np.unique(key, return_index=True, return_inverse=True)
+    cells = ij[first]
+    cell_labels = cluster_points((cells + 0.5) * config.voxel_m, config.clusterer, config.eps_m,
+                                 max(2, config.min_points // 2), config.min_cluster_size)
+    return cell_labels[cell_of.ravel()]
+
+
+def cluster_voxels(cent: np.ndarray, normal: np.ndarray, config: GapConfig) -> np.ndarray:
+    """Cluster labels (M,) of the gap voxel centroids ``cent`` (M, 3): in the plane (``cluster_footprint``, ours)
+    or in 3-D (the paper); -1 = noise."""
+    if config.cluster_space == "plane":
+        return cluster_footprint(cent @ plane_axes(normal).T, config)
+    return cluster_points(cent, config.clusterer, config.eps_m, config.min_points, config.min_cluster_size)
+
+
+def point_labels(vox_labels: np.ndarray, gap_vox: np.ndarray, inv: np.ndarray, n_vox: int, low: np.ndarray
+                 ) -> np.ndarray:
+    """(n,) cluster label of each kept point: its voxel's (``vox_labels`` for the voxels ``gap_vox``), -1 for
+    points in other voxels or not ``low`` themselves."""
+    vox_label = np.full(n_vox, -1, np.int64)
+    vox_label[gap_vox] = vox_labels
+    out = vox_label[inv]
+    out[~low] = -1
+    return out
+
+
+@dataclass(frozen=True)
+class Openings:
+    """Connected image regions of the pixels whose rays pass more than ``margin_m`` below the surface
+    (``labels`` (H, W) int32, 0 = none), for the opening test of ``footprint_volume``; ``K`` their camera."""
+
+    labels: np.ndarray
+    margin_m: float
+    K: CameraIntrinsics
+
+
+def below_surface(heights: np.ndarray, valid: np.ndarray, roi: np.ndarray, h_rest: np.ndarray, surface: float,
+                  K: CameraIntrinsics) -> Openings:
+    """The ``Openings`` of a depth frame: points of the ROI more than 3 noise sigmas (the robust spread of the
+    non-gap heights ``h_rest`` about the surface; at least 0.6 mm) below the surface, closed over pixels without
+    depth only (edge dropouts), never over measured surface pixels. ``heights`` (N,) of the valid pixels."""
+    noise = 1.4826 * float(np.median(np.abs(h_rest - surface))) if len(h_rest) else 0.0
+    margin = max(0.0006, 3 * noise)
+    below = np.zeros(valid.shape, np.uint8)
+    below[valid] = (heights < surface - margin) & roi
+    below |= cv2.morphologyEx(below, cv2.MORPH_CLOSE, np.ones((5, 5), np.uint8)) & ~valid
+    _, labels = cv2.connectedComponents(below, connectivity=8)
+    return Openings(labels, margin, K)
+
+
+def measure_gap(P: np.ndarray, normal: np.ndarray, d: float, surface: float, config: GapConfig,
+                pix: np.ndarray | None = None, openings: Openings | None = None) -> Gap | None:
+    """One cluster's points ``P`` (M, 3) as a ``Gap`` (None under ``min_volume_cm3``). With a depth frame:
+    ``pix`` (M, 2) their pixels (v, u) and the frame's ``openings``; the gap's mask is its pixels, its opening the
+    below-surface regions they touch. Bounds cover the points and the opening at surface level (hull: the points
+    lifted to it)."""
+    mask = opening = None
+    if openings is not None and pix is not None:
+        mask = np.zeros(openings.labels.shape, bool)
+        mask[pix[:, 0], pix[:, 1]] = True
+        regions = np.unique(openings.labels[pix[:, 0], pix[:, 1]])
+        if config.volume == "footprint":
+            opening = np.isin(openings.labels, regions[regions > 0])
+    if config.volume == "hull":
+        vol = hull_volume(P, normal, d, surface)
+        rim = P + np.outer(surface - (P @ normal + d), normal)
+        area = 0.0
+    elif openings is not None:
+        vol, area, rim = footprint_volume(P, normal, d, surface, config, opening, openings.K, openings.margin_m)
     else:
-        above = hts_all > config.object_min_height_m
-        cent, inv = voxel_index(pts_all[above], 0.004)
-        lab = cluster_points(cent, "dbscan", eps=0.0065, min_points=3)
-        roi = np.ones(len(pts_all), bool)
-        if (lab >= 0).any():
-            best = np.bincount(lab[lab >= 0]).argmax()
-            obj = pts_all[above][lab[inv] == best]
-            ax = plane_axes(normal)
-            roi = in_hull_2d(pts_all @ ax.T, obj @ ax.T)
+        vol, area, rim = footprint_volume(P, normal, d, surface, config)
+    if vol * 1e6 < config.min_volume_cm3:
+        return None
+    allp = np.concatenate([P, rim]) if len(rim) else P
+    lo, hi = allp.min(0), allp.max(0)
+    depth = float(surface - (P @ normal + d).min())
+    return Gap((lo + hi) / 2, np.stack([lo, hi]), vol * 1e6, area * 1e6, depth * 1000, len(P), mask)
+
+
+def measure_gaps(P: np.ndarray, labels: np.ndarray, normal: np.ndarray, d: float, surface: float,
+                 config: GapConfig, pix: np.ndarray | None = None, openings: Openings | None = None) -> Gaps:
+    """Every cluster of at least ``min_points`` points (``labels`` (n,) of ``P`` (n, 3)) measured, the small
+    ones dropped, largest volume first."""
+    gaps: list[Gap] = []
+    for k in np.unique(labels[labels >= 0]):
+        sel = labels == k
+        if sel.sum() < config.min_points:
+            continue
+        g = measure_gap(P[sel], normal, d, surface, config, None if pix is None else pix[sel], openings)
+        if g is not None:
+            gaps.append(g)
+    gaps.sort(key=lambda g: -g.volume_cm3)
+    return Gaps.from_records(gaps, None if openings is None else openings.labels.shape)
+
+
+class _Laps:
+    """Step timings in ms: ``lap(name)`` books the time since the previous lap."""
+
+    def __init__(self) -> None:
+        self.t0 = time.perf_counter()
+        self.ms: dict[str, float] = {}
+
+    def lap(self, name: str) -> None:
+        self.ms[name] = (time.perf_counter() - self.t0) * 1000 - sum(self.ms.values())
+
+    def done(self) -> dict[str, float]:
+        self.ms["total"] = (time.perf_counter() - self.t0) * 1000
+        return {k: round(v, 2) for k, v in self.ms.items()}
+
+
+# --- pipeline -----------------------------------------------------------------------------------------------------
+
+def detect_gaps(frame: RGBDFrame | None = None, points: np.ndarray | None = None,
+                config: GapConfig | None = None) -> GapResult:
+    """Gaps in an organised depth frame (``frame``) or an unorganised camera-frame cloud (``points`` (N, 3) m)."""
+    config = config or GapConfig()
+    laps = _Laps()
+    pts, valid, sample = gap_cloud(frame, points)
+    normal, d = support_plane(sample, config)
+    laps.lap("plane")
+    heights = pts @ normal + d
+    roi = object_roi(pts, heights, normal, valid, config)
     idx = np.flatnonzero(roi)
     if len(idx) < 10:
         raise NoDataError("nothing in the region of interest (no object above the support plane)")
-    tm["roi"] = (time.perf_counter() - t0) * 1000 - sum(tm.values())
-    # Outlier removal on voxel centroids (one vote per voxel keeps Open3D's kNN cheap), mapped back to points.
-    cent, inv = voxel_index(pts_all[idx], config.voxel_m)
-    keep_vox = statistical_inliers(cent, config.outlier_neighbors, config.outlier_std_ratio)
-    idx = idx[keep_vox[inv]]
-    inv = inv[keep_vox[inv]]
-    tm["outliers"] = (time.perf_counter() - t0) * 1000 - sum(tm.values())
-    h = hts_all[idx]
-    split = otsu_height(h)
-    ax = plane_axes(normal)
-    ab_idx = pts_all[idx] @ ax.T  # plane coordinates of the kept points (rim band, top footprint)
-    if config.threshold == "surface":
-        band = rim_band(ab_idx)
-        surface = surface_level(h[band], min_share=0.25) if band.sum() > 50 else surface_level(h)
-    else:
-        surface = float(np.median(h[h > split]))
-    thr = surface - config.min_depth_m if config.threshold == "surface" else split
+    laps.lap("roi")
+    idx, inv, cent, keep_vox = remove_outliers(pts, idx, config)
+    laps.lap("outliers")
+    h = heights[idx]
+    ab = pts[idx] @ plane_axes(normal).T  # plane coordinates of the kept points (rim band, top footprint)
+    surface, thr = surface_and_threshold(h, ab, config)
     # Gap candidates must lie over the object's top surface in the plane (its visible outer walls do not).
-    inside = top_footprint(ab_idx, np.abs(h - surface) < config.min_depth_m)
+    inside = top_footprint(ab, np.abs(h - surface) < config.min_depth_m)
     low = (h < thr) & inside
-    cnt = np.maximum(np.bincount(inv, minlength=len(cent)), 1)
-    vox_h = np.bincount(inv, weights=h, minlength=len(cent)) / cnt
-    vox_in = np.bincount(inv, weights=inside, minlength=len(cent)) / cnt > 0.5
-    gap_vox = np.flatnonzero((vox_h < thr) & keep_vox & vox_in)
-    if config.cluster_space == "plane":  # cluster the occupied footprint cells once each (walls stack many voxels)
-        ab = cent[gap_vox] @ ax.T
-        ij = np.floor(ab / config.voxel_m).astype(np.int64).reshape(-1, 2)
-        rel = ij - (ij.min(0) if len(ij) else 0)
-        key = rel[:, 0] * (int(rel[:, 1].max()) + 1 if len(rel) else 1) + rel[:, 1]  # 1-D keys: a fast unique
-        _, first, cell_of = np.unique(key, return_index=True, return_inverse=True)
-        cells = ij[first]
-        cell_labels = cluster_points((cells + 0.5) * config.voxel_m, config.clusterer, config.eps_m,
-                                     max(2, config.min_points // 2), config.min_cluster_size)
-        labels = cell_labels[cell_of.ravel()]
-    else:
-        labels = cluster_points(cent[gap_vox], config.clusterer, config.eps_m, config.min_points,
-                                config.min_cluster_size)
-    vox_label = np.full(len(cent), -1, np.int64)
-    vox_label[gap_vox] = labels
-    pt_label = vox_label[inv]
-    pt_label[~low] = -1
-    tm["threshold_cluster"] = (time.perf_counter() - t0) * 1000 - sum(tm.values())
-    # Pixels whose rays pass below the surface at all (for the opening test), as connected image regions.
-    if frame is not None:
-        below = np.zeros(valid.shape, np.uint8)
-        noise = 1.4826 * float(np.median(np.abs(h[~low] - surface))) if (~low).any() else 0.0
-        below_margin = max(0.0006, 3 * noise)
-        below_pts = pts_all @ normal + d < surface - below_margin
-        below[valid] = below_pts & roi
-        # Close over pixels without depth only (edge dropouts), never over measured surface pixels.
-        below |= cv2.morphologyEx(below, cv2.MORPH_CLOSE, np.ones((5, 5), np.uint8)) & ~valid
-        _, below_lab = cv2.connectedComponents(below, connectivity=8)
+    gap_vox = gap_voxels(h, inside, inv, keep_vox, thr)
+    labels = point_labels(cluster_voxels(cent[gap_vox], normal, config), gap_vox, inv, len(cent), low)
+    laps.lap("threshold_cluster")
+    pix = openings = None
+    if frame is not None and valid is not None:
+        openings = below_surface(heights, valid, roi, h[~low], surface, frame.intrinsics)
         pix = np.argwhere(valid)[idx]  # (n, 2) v, u
-        pt_label = merge_by_opening(pt_label, below_lab[pix[:, 0], pix[:, 1]])
-    gaps: list[Gap] = []
-    for k in np.unique(pt_label[pt_label >= 0]):
-        sel = pt_label == k
-        if sel.sum() < config.min_points:
-            continue
-        P = pts_all[idx[sel]]
-        mask = None
-        if frame is not None:
-            mask = np.zeros(valid.shape, bool)
-            vv, uu = pix[sel, 0], pix[sel, 1]
-            mask[vv, uu] = True
-            regions = np.unique(below_lab[vv, uu])
-            opening = np.isin(below_lab, regions[regions > 0])
-        if config.volume == "hull":
-            vol = hull_volume(P, normal, d, surface)
-            rim = P + np.outer(surface - (P @ normal + d), normal)
-            area = 0.0
-        else:
-            if frame is not None:
-                vol, area, rim = footprint_volume(P, normal, d, surface, config, opening, frame.intrinsics,
-                                                  below_margin)
-            else:
-                vol, area, rim = footprint_volume(P, normal, d, surface, config)
-        allp = np.concatenate([P, rim]) if len(rim) else P
-        lo, hi = allp.min(0), allp.max(0)
-        depth = float(surface - (P @ normal + d).min())
-        if vol * 1e6 < config.min_volume_cm3:
-            continue
-        gaps.append(Gap((lo + hi) / 2, np.stack([lo, hi]), vol * 1e6, area * 1e6, depth * 1000, int(sel.sum()), mask))
-    gaps.sort(key=lambda g: -g.volume_cm3)
-    tm["volumes"] = (time.perf_counter() - t0) * 1000 - sum(tm.values())
-    tm["total"] = (time.perf_counter() - t0) * 1000
-    return GapResult(gaps, surface, thr, normal, d, int(len(idx)), {k: round(v, 2) for k, v in tm.items()})
+        labels = merge_by_opening(labels, openings.labels[pix[:, 0], pix[:, 1]])
+    gaps = measure_gaps(pts[idx], labels, normal, d, surface, config, pix, openings)
+    laps.lap("volumes")
+    return GapResult(gaps, surface, thr, normal, d, int(len(idx)), laps.done())

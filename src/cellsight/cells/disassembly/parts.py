@@ -20,10 +20,12 @@ from typing import Any
 
 import numpy as np
 
+from cellsight.cells.disassembly.results import Parts
 from cellsight.core.errors import InputError
 from cellsight.core.frame import RGBDFrame
 from cellsight.core.geometry import transform_points
-from cellsight.core.rle import encode_mask
+from cellsight.core.instances import Instances
+from cellsight.models.runtime import cached_model
 
 MODELS_DIR = Path(__file__).resolve().parents[2] / "models"
 SHIPPED_VARIANTS = ("rgb", "rgbxyz")
@@ -72,55 +74,52 @@ def _median_point(points: np.ndarray) -> np.ndarray | None:
     return np.median(points[ok], axis=0) if ok.any() else None
 
 
-def _r(v: np.ndarray, nd: int = 6) -> list[float]:
-    return [round(float(x), nd) for x in v]
-
-
-def detect_parts(model: PartsModel, frame: RGBDFrame, image: str, pixel_map: Any = None) -> list[dict[str, Any]]:
-    """Parts in ``frame`` (named ``image`` in the document: "top" | "rgbd") as predicate dicts:
-    ``class`` (name), ``class_id`` (taxonomy id 1-12, core.classes.PART_CLASSES), ``score``, ``image``,
-    ``box_xyxy`` (px), ``center_px`` (mask centroid, px), ``area_px``, ``mask`` (COCO RLE at the frame's
-    resolution) and, when 3-D is known, ``center_camera_m`` (the frame's camera; RGB-D frame only) and
-    ``center_world_m`` (needs the frame's T_world_camera, or the pixel map for the top frame)."""
-    from cellsight.core.classes import PART_CLASSES
-
-    ids = sorted(PART_CLASSES)
-    inst = model.segmenter.segment(frame)
+def part_centers(masks: np.ndarray, frame: RGBDFrame, pixel_map: Any = None
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Per mask (N, H, W): centroid (N, 2) px, area (N,) px, and the 3-D centre in the frame's camera and in the
+    world (N, 3) each, NaN where unknown: the median of the mask's points from the frame's depth, else of at most
+    ``MAX_LIFT_PX`` of its pixels lifted by ``pixel_map`` (world only)."""
+    n = len(masks)
+    centers_px, areas = np.zeros((n, 2)), np.zeros(n, np.int64)
+    cam, world = np.full((n, 3), np.nan), np.full((n, 3), np.nan)
     xyz = frame.xyz() if frame.has_depth else None
-    out = []
-    for k in range(len(inst)):
-        m = inst.masks[k]
+    for k, m in enumerate(masks):
         vs, us = np.nonzero(m)
-        if not len(us):
-            continue
-        c = int(inst.class_ids[k])
-        d: dict[str, Any] = {"class": PART_CLASSES[ids[c]], "class_id": ids[c],
-                             "score": round(float(inst.scores[k]), 4), "image": image,
-                             "box_xyxy": _r(inst.boxes_xyxy[k], 2),
-                             "center_px": [round(float(us.mean()), 2), round(float(vs.mean()), 2)],
-                             "area_px": int(len(us))}
+        centers_px[k], areas[k] = (us.mean(), vs.mean()), len(us)
         if xyz is not None:
             pc = _median_point(xyz[vs, us])
             if pc is not None:
-                d["center_camera_m"] = _r(pc)
+                cam[k] = pc
                 if frame.T_world_camera is not None:
-                    d["center_world_m"] = _r(transform_points(frame.T_world_camera, pc[None])[0])
+                    world[k] = transform_points(frame.T_world_camera, pc[None])[0]
         elif pixel_map is not None:
             step = max(1, len(us) // MAX_LIFT_PX)
             pw = _median_point(pixel_map(np.column_stack([us[::step], vs[::step]]).astype(np.float64)))
             if pw is not None:
-                d["center_world_m"] = _r(pw)
-        d["mask"] = encode_mask(m)
-        out.append(d)
-    return out
+                world[k] = pw
+    return centers_px, areas, cam, world
 
 
-_LOADED: dict[str, PartsModel] = {}
+def detect_parts(model: PartsModel, frame: RGBDFrame, image: str, pixel_map: Any = None) -> Parts:
+    """Parts in ``frame`` (named ``image`` in the document: "top" | "rgbd"), empty masks dropped: class ids are
+    the taxonomy's (1-12, core.classes.PART_CLASSES), masks at the frame's resolution, 3-D centres where known:
+    ``centers_camera_m`` (the frame's camera; RGB-D frame only), ``centers_world_m`` (needs the frame's
+    T_world_camera, or the pixel map for the top frame). ``to_json()`` gives the predicate dicts."""
+    from cellsight.core.classes import PART_CLASSES
+
+    ids = np.array(sorted(PART_CLASSES), np.int64)
+    inst = model.segmenter.segment(frame)
+    if inst.masks is None:
+        if len(inst):
+            raise InputError(f"{model.folder}: the parts model gave instances without masks")
+        inst = Instances.empty(*frame.intrinsics.shape)
+    assert inst.masks is not None
+    inst = inst[inst.masks.any(axis=(1, 2))]
+    centers_px, areas, cam, world = part_centers(inst.masks, frame, pixel_map)
+    data = {"centers_px": centers_px, "areas_px": areas, "centers_camera_m": cam, "centers_world_m": world}
+    return Parts(Instances(inst.boxes_xyxy, inst.masks, inst.scores, ids[inst.class_ids], data), image)
 
 
 def cached_parts_model(folder: str | Path) -> PartsModel:
     """``load_parts_model`` once per folder and process (analyzing many scenes reuses the ONNX session)."""
-    key = str(Path(folder).resolve())
-    if key not in _LOADED:
-        _LOADED[key] = load_parts_model(folder)
-    return _LOADED[key]
+    return cached_model("parts", str(Path(folder).resolve()), lambda: load_parts_model(folder))

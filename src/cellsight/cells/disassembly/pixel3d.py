@@ -16,7 +16,7 @@ from scipy import ndimage
 from cellsight.core.camera import CameraIntrinsics
 from cellsight.core.errors import NoDataError
 from cellsight.core.frame import RGBDFrame
-from cellsight.core.geometry import transform_points
+from cellsight.core.geometry import project_points, transform_points
 
 
 @dataclass(frozen=True)
@@ -60,10 +60,7 @@ def visible_points(points_world: np.ndarray, K: CameraIntrinsics, T_world_camera
                    tol_m: float = 0.002) -> tuple[np.ndarray, np.ndarray]:
     """Project points into the camera; keep those in the image and not hidden behind a nearer point within a
     3x3 pixel neighbourhood. Returns (uv (M, 2), indices into ``points_world``)."""
-    pc = transform_points(np.linalg.inv(T_world_camera), points_world)
-    z = pc[:, 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        uv = np.stack([K.fx * pc[:, 0] / z + K.cx, K.fy * pc[:, 1] / z + K.cy], 1)
+    uv, z = project_points(transform_points(np.linalg.inv(T_world_camera), points_world), K)
     ok = (z > 0) & (uv[:, 0] >= -0.5) & (uv[:, 0] < K.width - 0.5) & (uv[:, 1] >= -0.5) & (uv[:, 1] < K.height - 0.5)
     idx = np.flatnonzero(ok)
     iu, iv = np.round(uv[idx, 0]).astype(int), np.round(uv[idx, 1]).astype(int)

@@ -31,9 +31,10 @@ import numpy as np
 from cellsight.cells.disassembly.gaps import GapConfig, detect_gaps
 from cellsight.cells.disassembly.parts import cached_parts_model, detect_parts, find_parts_models
 from cellsight.cells.disassembly.pixel3d import PixelMapConfig, fit_pixel_map
+from cellsight.cells.disassembly.results import Gaps
 from cellsight.core.errors import InputError
 from cellsight.core.frame import RGBDFrame, load_frame
-from cellsight.core.geometry import transform_points
+from cellsight.core.geometry import project_points, transform_points
 from cellsight.core.rle import encode_mask
 
 FORMAT = "cellsight-hdd-predicates/1"
@@ -88,6 +89,22 @@ def _screws(frame: RGBDFrame, pixel_map: Any) -> list[dict[str, Any]]:
     return out
 
 
+def _gaps(gaps: Gaps, T_world_rgbd: np.ndarray | None, top: RGBDFrame | None) -> list[dict[str, Any]]:
+    """The document's gaps: ids, the gap JSON (world too when the RGB-D pose is known), the centre's pixel in the
+    top image when a posed ``top`` frame is given, the mask in the RGB-D image."""
+    out = []
+    for k, g in enumerate(gaps):
+        d = {"id": k, **g.to_json(T_world_rgbd)}
+        if top is not None and top.T_world_camera is not None and T_world_rgbd is not None:
+            pc = transform_points(np.linalg.inv(top.T_world_camera) @ T_world_rgbd, g.center_camera_m[None])
+            uv, _ = project_points(pc, top.intrinsics)
+            d["center_px_top"] = [round(float(uv[0, 0]), 2), round(float(uv[0, 1]), 2)]
+        if g.mask is not None:
+            d["mask_rgbd"] = encode_mask(g.mask)
+        out.append(d)
+    return out
+
+
 def _frame_info(f: RGBDFrame) -> dict[str, Any]:
     K = f.intrinsics
     return {"width": K.width, "height": K.height, "has_depth": f.has_depth,
@@ -113,7 +130,7 @@ def _parts(doc: dict[str, Any], rgbd: RGBDFrame, top: RGBDFrame | None, pixel_ma
         on_top = pm.image == "top" and top is not None and top.rgb is not None
         frame, image = (top, "top") if on_top else (rgbd, "rgbd")
         assert frame is not None
-        for d in detect_parts(pm, frame, image, pixel_map if on_top else None):
+        for d in detect_parts(pm, frame, image, pixel_map if on_top else None).to_json():
             doc["parts"].append({"id": len(doc["parts"]), **d})
         doc["parts_models"].append({"folder": str(pm.folder), "variant": pm.variant, "image": image,
                                     "input_size": list(pm.segmenter.config.input_size)})
@@ -134,16 +151,7 @@ def analyze(rgbd: RGBDFrame, top: RGBDFrame | None = None, config: AnalyzeConfig
     top_ok = top is not None and top.T_world_camera is not None and T_wc is not None
     if top is not None:
         doc["frames"]["top"] = _frame_info(top)
-    for k, g in enumerate(res.gaps):
-        d = {"id": k, **g.to_json(T_wc)}
-        if top_ok:
-            pc = transform_points(np.linalg.inv(top.T_world_camera) @ T_wc, g.center_camera_m[None])[0]
-            K = top.intrinsics
-            d["center_px_top"] = [round(float(K.fx * pc[0] / pc[2] + K.cx), 2),
-                                  round(float(K.fy * pc[1] / pc[2] + K.cy), 2)]
-        if g.mask is not None:
-            d["mask_rgbd"] = encode_mask(g.mask)
-        doc["gaps"].append(d)
+    doc["gaps"] = _gaps(res.gaps, T_wc, top if top_ok else None)
     pixel_map = None
     if top_ok:
         t1 = time.perf_counter()

@@ -131,15 +131,11 @@ class CenterModel:
         return self.net.run(net_input(rgb, s)), s
 
 
-_MODELS: dict[str, CenterModel] = {}
-
-
 def get_center_model(model_dir: Path) -> CenterModel | None:
     """The heatmap network in ``model_dir`` (cached), or None when that folder has none."""
     path = Path(model_dir) / CENTER_MODEL
     if not path.is_file():
         return None
-    key = str(path)
-    if key not in _MODELS:
-        _MODELS[key] = CenterModel(path)
-    return _MODELS[key]
+    from cellsight.models.runtime import cached_model
+
+    return cached_model("screw-centers", str(path.resolve()), lambda: CenterModel(path))

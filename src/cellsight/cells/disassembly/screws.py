@@ -15,15 +15,16 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 import cv2
 import numpy as np
 
+from cellsight.cells.disassembly.results import Screws
 from cellsight.cells.disassembly.screw_centers import decode, get_center_model, sample
 from cellsight.core.camera import CameraIntrinsics
 from cellsight.core.errors import InputError
 from cellsight.core.frame import RGBDFrame
+from cellsight.core.geometry import backproject_pixels
 from cellsight.segment.metrics import circle_iou
 
 CROP = 32          # classifier input, pixels (48 was tried: 97.7 % vs 98.4 % on validation)
@@ -50,39 +51,6 @@ class ScrewConfig:
     score_threshold: float = 0.5
     weights: tuple[float, float] | None = None   # ensemble weighted sum; None = the trained weights (metrics.json)
     model_dir: Path = field(default=MODEL_DIR)
-
-
-@dataclass
-class Screws:
-    """Detections: centres (N, 2) px, radii (N,) px, scores (N,), and, when a scale is known, 3-D centres
-    (N, 3) camera frame m and head diameters (N,) mm (NaN where unknown)."""
-
-    centers_px: np.ndarray
-    radii_px: np.ndarray
-    scores: np.ndarray
-    centers_camera_m: np.ndarray | None = None
-    diameters_mm: np.ndarray | None = None
-
-    def __len__(self) -> int:
-        return len(self.scores)
-
-    @property
-    def boxes_xyxy(self) -> np.ndarray:
-        c, r = self.centers_px, self.radii_px[:, None]
-        return np.concatenate([c - r, c + r], 1).astype(np.float32)
-
-    def to_json(self) -> list[dict[str, Any]]:
-        out = []
-        for i in range(len(self)):
-            d: dict[str, Any] = {"center_px": [round(float(v), 2) for v in self.centers_px[i]],
-                                 "radius_px": round(float(self.radii_px[i]), 2),
-                                 "score": round(float(self.scores[i]), 4),
-                                 "box_xyxy": [round(float(v), 2) for v in self.boxes_xyxy[i]]}
-            if self.centers_camera_m is not None and np.all(np.isfinite(self.centers_camera_m[i])):
-                d["center_camera_m"] = [round(float(v), 6) for v in self.centers_camera_m[i]]
-                d["diameter_mm"] = round(float(self.diameters_mm[i]), 2)
-            out.append(d)
-        return out
 
 
 def preprocess(rgb: np.ndarray, config: ScrewConfig) -> np.ndarray:
@@ -216,14 +184,12 @@ class ScrewClassifier:
         return (self.weights[0] * probs[0] + self.weights[1] * probs[1]).astype(np.float32)
 
 
-_CLASSIFIERS: dict[tuple[str, tuple[float, float] | None], ScrewClassifier] = {}
-
-
 def get_classifier(config: ScrewConfig) -> ScrewClassifier:
-    key = (str(config.model_dir), config.weights)
-    if key not in _CLASSIFIERS:
-        _CLASSIFIERS[key] = ScrewClassifier(config.model_dir, config.weights)
-    return _CLASSIFIERS[key]
+    """The ensemble of ``config.model_dir`` with ``config.weights``, loaded once per process."""
+    from cellsight.models.runtime import cached_model
+
+    key = (str(Path(config.model_dir).resolve()), config.weights)
+    return cached_model("screw-classifier", key, lambda: ScrewClassifier(config.model_dir, config.weights))
 
 
 def center_output(rgb: np.ndarray, r: tuple[float, float], config: ScrewConfig) -> tuple[np.ndarray, float] | None:
@@ -275,15 +241,20 @@ def detect_screws(rgb: np.ndarray, K: CameraIntrinsics | None = None, depth_m: n
         score = c[:, 3].astype(np.float32)
     else:
         score = c[:, 3].astype(np.float32) if len(c) else np.zeros(0, np.float32)
-    det = Screws(c[:, :2].astype(np.float32), c[:, 2].astype(np.float32), score)
+    det = Screws.from_circles(c[:, :2], c[:, 2], score)
     if depth_m is not None and K is not None and len(det):
-        iu = np.clip(np.round(det.centers_px[:, 0]).astype(int), 0, K.width - 1)
-        iv = np.clip(np.round(det.centers_px[:, 1]).astype(int), 0, K.height - 1)
-        z = depth_m[iv, iu].astype(float)
-        det.centers_camera_m = np.stack([(det.centers_px[:, 0] - K.cx) * z / K.fx,
-                                         (det.centers_px[:, 1] - K.cy) * z / K.fy, z], 1)
-        det.diameters_mm = 2 * det.radii_px * z / ((K.fx + K.fy) / 2) * 1000
+        det = lift_screws(det, depth_m, K)
     return det
+
+
+def lift_screws(det: Screws, depth_m: np.ndarray, K: CameraIntrinsics) -> Screws:
+    """``det`` with 3-D centres (the registered depth at each centre's nearest pixel, back-projected; NaN where
+    there is none) and head diameters in mm at that depth."""
+    iu = np.clip(np.round(det.centers_px[:, 0]).astype(int), 0, K.width - 1)
+    iv = np.clip(np.round(det.centers_px[:, 1]).astype(int), 0, K.height - 1)
+    z = depth_m[iv, iu].astype(float)
+    return det.with_3d(backproject_pixels(det.centers_px, z, K), 2 * det.radii_px * z / ((K.fx + K.fy) / 2) * 1000)
+
 
 def work_distance_m(frame: RGBDFrame) -> float | None:
     """Distance from the camera to the work surface (world z = 0, our convention) along its optical axis."""

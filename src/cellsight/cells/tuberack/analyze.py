@@ -11,7 +11,8 @@ from typing import Any
 
 import numpy as np
 
-from cellsight.cells.tuberack.caps import Cap, CapConfig, extract_caps
+from cellsight.cells.tuberack.cap_result import Cap, Caps
+from cellsight.cells.tuberack.caps import CapConfig, extract_caps
 from cellsight.cells.tuberack.features import FEATURE_VERSION, cap_features, clipped_fraction, plate_colour, view_gains
 from cellsight.cells.tuberack.pipeline import estimate_occupancy
 from cellsight.core.errors import InputError
@@ -88,23 +89,27 @@ def measure_caps(g: RGBDFrame, views: list[tuple[str, RGBDFrame]], rack: RackMod
         frames["<global>"] = g_posed
         jobs["<global>"] = (remaining, [])
     gains = view_gains({name: plate_colour(frames[name], rack, T_world_rack) for name in jobs})
-    best: dict[tuple[int, int], tuple[float, Cap, str]] = {}
-    whole: dict[tuple[int, int], Cap] = {}
+    extracted: dict[str, Caps] = {}
+    best: dict[tuple[int, int], tuple[float, str, int]] = {}  # slot -> (colour score, view, cap index in it)
+    whole: dict[tuple[int, int], tuple[int, str, int]] = {}  # slot -> (cap points, view, cap index in it)
     for name, (sl, chk) in jobs.items():
         rgb = frames[name].rgb
-        for cap in extract_caps(frames[name], rack, T_world_rack, sl, config.caps, check=chk, occupied=slots):
-            key = (cap.row, cap.col)
-            score = cap.n_points * (1.0 - 0.9 * clipped_fraction(rgb, cap.mask)) if rgb is not None else cap.n_points
+        caps = extracted[name] = extract_caps(frames[name], rack, T_world_rack, sl, config.caps, check=chk,
+                                              occupied=slots)
+        for i, (key, n) in enumerate(zip(caps.slots, caps.n_points.tolist())):
+            score = n * (1.0 - 0.9 * clipped_fraction(rgb, caps.masks[i])) if rgb is not None else n
             if key not in best or score > best[key][0]:
-                best[key] = (score, cap, name)
-            if key not in whole or cap.n_points > whole[key].n_points:
-                whole[key] = cap
+                best[key] = (score, name, i)
+            if key not in whole or n > whole[key][0]:
+                whole[key] = (n, name, i)
     out = {}
-    for key, (_, cap, name) in best.items():
+    for key, (_, name, i) in best.items():
         rgb = frames[name].rgb
         if rgb is None:
             raise InputError("type recognition needs rgb.png in the views")
-        out[key] = (whole[key], cap_features(rgb, cap, gains[name], geometry=whole[key]))
+        _, g_name, g_i = whole[key]
+        geometry = extracted[g_name][[g_i]]
+        out[key] = (extracted[g_name][g_i], cap_features(rgb, extracted[name][[i]], gains[name], geometry)[0])
     return out
 
 

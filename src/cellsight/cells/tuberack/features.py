@@ -32,7 +32,8 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from cellsight.cells.tuberack.caps import Cap
+from cellsight.cells.tuberack.cap_result import Caps
+from cellsight.core.errors import InputError
 from cellsight.core.frame import RGBDFrame
 from cellsight.core.geometry import transform_points
 from cellsight.core.rack import RackModel
@@ -112,19 +113,34 @@ def clipped_fraction(rgb: np.ndarray, mask: np.ndarray) -> float:
     return float((px >= CLIPPED).any(axis=1).mean()) if len(px) else 0.0
 
 
-def cap_features(rgb: np.ndarray, cap: Cap, gain: np.ndarray | None = None, geometry: Cap | None = None
+def cap_features(rgb: np.ndarray, caps: Caps, gain: np.ndarray | None = None, geometry: Caps | None = None
                  ) -> np.ndarray:
-    """Scaled feature vector (len(NAMES),) of one extracted cap in its view's RGB image; ``gain`` (3,) multiplies
-    the linear colour first (the view's plate correction, see ``view_gains``). ``geometry``: the same cap extracted
-    in another view, whose diameter, height and relief are used instead (the view with the least clipped colour is
-    not always the one that sees the whole cap)."""
-    ys, xs = np.nonzero(cap.mask)
+    """Scaled feature vectors (N, len(NAMES)) float32 of the caps extracted in one view, from that view's RGB image;
+    ``gain`` (3,) multiplies the linear colour first (the view's plate correction, see ``view_gains``).
+    ``geometry``: the same N caps extracted in other views, whose diameter, height and relief are used instead (the
+    view with the least clipped colour is not always the one that sees the whole cap)."""
+    geo = caps if geometry is None else geometry
+    if len(geo) != len(caps):
+        raise InputError(f"cap_features: {len(caps)} caps but geometry for {len(geo)}")
+    F = np.zeros((len(caps), len(NAMES)), np.float32)
+    for i in range(len(caps)):
+        colour = region_colours(rgb, caps.masks[i], caps.center_px[i], gain)
+        shape = [geo.diameter_mm[i], geo.height_above_rack_mm[i], geo.relief_mm[i]]
+        F[i] = np.concatenate([colour, shape]).astype(np.float32) / SCALE
+    return F
+
+
+def region_colours(rgb: np.ndarray, mask: np.ndarray, center_px: np.ndarray, gain: np.ndarray | None = None
+                   ) -> np.ndarray:
+    """(8,) unscaled colour stats (``colour_stats``) of a cap's inner disc and outer ring: the mask's (H, W) pixels
+    around ``center_px`` (u, v), radius R the 97th percentile of their distance from it."""
+    ys, xs = np.nonzero(mask)
     px = rgb[ys, xs]
     ok = (px < CLIPPED).all(axis=1)  # a clipped channel has lost its value, and the pixel's hue with it
     lin = srgb_to_linear(px.astype(np.float32) / 255.0)
     if gain is not None:
         lin = lin * np.asarray(gain, np.float32)
-    u, v = cap.center_px
+    u, v = center_px
     r_px = np.hypot(xs - u, ys - v)
     R = max(float(np.percentile(r_px, 97)), 1.0)
 
@@ -139,9 +155,7 @@ def cap_features(rgb: np.ndarray, cap: Cap, gain: np.ndarray | None = None, geom
         inner = outer
     if not out_ok and in_ok and outer[2] > CLIPPED_CHROMA:
         outer = inner
-    geo = cap if geometry is None else geometry
-    f = np.concatenate([inner, outer, [geo.diameter_mm, geo.height_above_rack_mm, geo.relief_mm]]).astype(np.float32)
-    return f / SCALE
+    return np.concatenate([inner, outer])
 
 
 def view_gains(plates: dict[str, np.ndarray | None], strength: float = 0.5) -> dict[str, np.ndarray | None]:

@@ -2,7 +2,11 @@
 template of the plate (solid top with round holes) to the observed plate evidence with OpenCV's ECC (Euclidean).
 
 The plate evidence is rasterised in the plate's own plane (orthographic, ``grid_mm`` per cell), so perspective and
-camera tilt are removed before the 2-D alignment.
+camera tilt are removed before the 2-D alignment. The steps, each a function of its own: ``fit_plate_plane`` (table
+then plate plane), ``plate_axes`` (an orthonormal frame in that plane), ``rasterize_plate`` (plate evidence and the
+rack's footprint on the in-plane grid), ``footprint_rect`` (the initial pose: minimum-area rectangle of the
+footprint), ``align_plate`` (ECC of the plate template from that start), ``rack_transform`` (the warp back to
+``T_camera_rack``), ``slots_in_view`` and ``judge_pose`` (the quality record and the no-rack rules).
 """
 
 from __future__ import annotations
@@ -14,9 +18,10 @@ from typing import Any
 import cv2
 import numpy as np
 
+from cellsight.core.camera import CameraIntrinsics
 from cellsight.core.errors import NoDataError
 from cellsight.core.frame import RGBDFrame
-from cellsight.core.geometry import fit_plane, project_points, transform_points
+from cellsight.core.geometry import Plane, fit_plane, project_points, transform_points
 from cellsight.core.rack import RackModel
 from cellsight.core.transforms import make_transform
 
@@ -52,6 +57,45 @@ class RackPose:
         return self.status == "ok"
 
 
+@dataclass(frozen=True)
+class PlateAxes:
+    """An orthonormal frame in the plate plane (camera frame, metres): ``origin`` the plane's point nearest the
+    camera, ``e1`` the camera's x axis projected into the plane, ``e2 = normal x e1``, ``normal`` toward the camera."""
+
+    origin: np.ndarray
+    e1: np.ndarray
+    e2: np.ndarray
+    normal: np.ndarray
+
+
+@dataclass
+class PlateRaster:
+    """Camera points rasterised on the in-plane grid (``res_m`` per cell; cell (row, col) = (b, a) from
+    (``b0``, ``a0``)): ``obs`` (H, W) float32 share of plate points per cell (gaps filled from their neighbourhood),
+    ``seen`` (H, W) bool cells with evidence, ``footprint`` (H, W) count of points not far below the plate."""
+
+    obs: np.ndarray
+    seen: np.ndarray
+    footprint: np.ndarray
+    a0: float
+    b0: float
+    res_m: float
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.obs.shape
+
+
+@dataclass(frozen=True)
+class FootprintRect:
+    """Minimum-area rectangle of the footprint in raster cells: centre (x = column, y = row), yaw of its long side
+    from the raster's +x in degrees within +-90, and its (long, short) sides in cells."""
+
+    center: tuple[float, float]
+    angle_deg: float
+    sides: tuple[float, float]
+
+
 def _plate_template(rack: RackModel, shape: tuple[int, int], center_px: tuple[float, float], res_m: float
                     ) -> np.ndarray:
     """Float32 image: 1 on the solid top plate, 0 in holes and outside, rack centred at ``center_px`` (x, y)."""
@@ -68,45 +112,39 @@ def _plate_template(rack: RackModel, shape: tuple[int, int], center_px: tuple[fl
     return img
 
 
-def localize_rack(frame: RGBDFrame, rack: RackModel, config: LocalizeConfig = LocalizeConfig()) -> RackPose:
-    """Find the rack's top plate and its pose in ``frame`` (needs depth). Never raises for "no rack here"."""
-    if frame.depth_m is None:
-        return RackPose("no_rack", "frame has no depth; geometric localisation needs depth")
-    K = frame.intrinsics
-    xyz = frame.xyz()
-    valid = np.isfinite(xyz[..., 2])
-    pts = xyz[:: config.stride, :: config.stride][valid[:: config.stride, :: config.stride]]
-    if len(pts) < config.min_plate_points:
-        return RackPose("no_rack", f"only {len(pts)} valid depth points")
+def fit_plate_plane(pts: np.ndarray, rack: RackModel, config: LocalizeConfig = LocalizeConfig()) -> Plane:
+    """The rack's top plate in (N, 3) camera points: a first RANSAC plane (the table, or the plate itself when the
+    table is out of view), then a plane through the points ``rack.top_height_mm`` above it. Raises NoDataError."""
     top = rack.top_height_mm / 1000
-    try:
-        plane1 = fit_plane(pts, config.plane_threshold_m, config.plane_iterations, max_points=config.plane_max_points)
-    except NoDataError as e:
-        return RackPose("no_rack", str(e))
-    h1 = plane1.distance(pts)
-    cand = np.abs(h1 - top) < config.top_tolerance_m
+    plane1 = fit_plane(pts, config.plane_threshold_m, config.plane_iterations, max_points=config.plane_max_points)
+    cand = np.abs(plane1.distance(pts) - top) < config.top_tolerance_m
     if cand.sum() >= config.min_plate_points:
         plate_pts = pts[cand]  # plane1 is the table, the plate floats top_height above it
     else:
         plate_pts = pts[plane1.inliers]  # plane1 may be the plate itself (table out of view)
-    try:
-        plate = fit_plane(plate_pts, config.plane_threshold_m, config.plane_iterations,
-                          max_points=config.plane_max_points)
-    except NoDataError as e:
-        return RackPose("no_rack", str(e))
-    n = plate.normal
-    o = -plate.d * n
+    return fit_plane(plate_pts, config.plane_threshold_m, config.plane_iterations, max_points=config.plane_max_points)
+
+
+def plate_axes(plane: Plane) -> PlateAxes:
+    """The in-plane frame of ``plane`` (see ``PlateAxes``); its normal must not be parallel to the camera's x."""
+    n = plane.normal
+    o = -plane.d * n
     e1 = np.array([1.0, 0.0, 0.0]) - n[0] * n
     e1 /= np.linalg.norm(e1)
-    e2 = np.cross(n, e1)
+    return PlateAxes(o, e1, np.cross(n, e1), n)
 
-    # Rasterise every valid point in plate coordinates: plate evidence = |h| small.
-    P = xyz[valid].astype(np.float64) - o
-    a, b, h = P @ e1, P @ e2, P @ n
+
+def plate_coordinates(points: np.ndarray, axes: PlateAxes) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(N, 3) camera points -> in-plane coordinates a, b and height h above the plane (N,) each, float64."""
+    P = np.asarray(points).astype(np.float64) - axes.origin
+    return P @ axes.e1, P @ axes.e2, P @ axes.normal
+
+
+def rasterize_plate(a: np.ndarray, b: np.ndarray, h: np.ndarray, on_plate: np.ndarray, rack: RackModel,
+                    config: LocalizeConfig = LocalizeConfig()) -> PlateRaster:
+    """Grid the in-plane coordinates (``plate_coordinates``) around the plate points' median: plate evidence per
+    cell (``on_plate``: |h| small) and the rack's footprint (h > -``footprint_depth_m``)."""
     res = config.grid_mm / 1000
-    on_plate = np.abs(h) < config.top_tolerance_m
-    if on_plate.sum() < config.min_plate_points:
-        return RackPose("no_rack", f"top plate too small ({int(on_plate.sum())} points)")
     diag = math.hypot(rack.size_mm[0], rack.size_mm[1]) / 1000
     half = 0.65 * diag  # raster covers the rack at any yaw around the plate points' median, plus a margin
     a0, b0 = np.median(a[on_plate]) - half, np.median(b[on_plate]) - half
@@ -122,48 +160,72 @@ def localize_rack(frame: RGBDFrame, rack: RackModel, config: LocalizeConfig = Lo
     blur_obs, blur_seen = cv2.blur(obs, (5, 5)), cv2.blur(seen.astype(np.float32), (5, 5))
     filled = blur_seen > 0
     obs = np.where(seen, obs, np.where(filled, blur_obs / np.maximum(blur_seen, 1e-6), 0)).astype(np.float32)
-    seen = filled
-
-    # Initial pose: minimum-area rectangle of the rack's footprint (plate, rim and tubes: everything not far below
-    # the plate, so neither the table nor the well floors), long side taken as the rack's x axis. Tubes are in the
-    # footprint at their true 3-D position, so tall tubes do not bite into it as they do into the plate.
     foot = np.bincount(flat, weights=(h[inside] > -config.footprint_depth_m), minlength=W * H).reshape(H, W)
-    mask = (foot > 0).astype(np.uint8)
+    return PlateRaster(obs, filled, foot, a0, b0, res)
+
+
+def footprint_rect(footprint: np.ndarray) -> FootprintRect | None:
+    """Minimum-area rectangle of the largest connected footprint region (closed over 9 cells), long side as the
+    rack's x axis; None when there is no footprint.
+
+    The footprint is plate, rim and tubes: everything not far below the plate, so neither the table nor the well
+    floors. Tubes are in it at their true 3-D position, so tall tubes do not bite into it as they do into the plate.
+    """
+    mask = (footprint > 0).astype(np.uint8)
     mask = cv2.morphologyEx(mask, cv2.MORPH_CLOSE, np.ones((9, 9), np.uint8))
     ncomp, lab, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
     if ncomp < 2:
-        return RackPose("no_rack", "no plate region found")
+        return None
     big = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
     ys, xs = np.nonzero(lab == big)
     (rcx, rcy), (rw, rh), ang = cv2.minAreaRect(np.stack([xs, ys], 1).astype(np.float32))
     if rw < rh:
         ang += 90.0
     ang = (ang + 90.0) % 180.0 - 90.0  # long side within +-90 deg of the plate's e1 axis
-    expected = (rack.size_mm[0] / config.grid_mm, rack.size_mm[1] / config.grid_mm)
-    measured = (max(rw, rh), min(rw, rh))
+    return FootprintRect((rcx, rcy), ang, (max(rw, rh), min(rw, rh)))
 
-    tmpl = _plate_template(rack, (H, W), (W / 2, H / 2), res)
-    th = math.radians(ang)
+
+def align_plate(raster: PlateRaster, rack: RackModel, start: FootprintRect) -> tuple[float, np.ndarray]:
+    """ECC (Euclidean) of the plate template, centred in the raster, onto ``raster.obs`` from the pose ``start``:
+    (correlation, 2x3 float32 warp template -> raster). Raises cv2.error when it does not converge."""
+    H, W = raster.shape
+    tmpl = _plate_template(rack, (H, W), (W / 2, H / 2), raster.res_m)
+    th = math.radians(start.angle_deg)
     c, s = math.cos(th), math.sin(th)
+    rcx, rcy = start.center
     warp = np.array([[c, -s, rcx - (c * W / 2 - s * H / 2)], [s, c, rcy - (s * W / 2 + c * H / 2)]], np.float32)
     # ECC's mask marks the valid cells of the observed raster: unobserved cells (no depth) are ignored.
-    obs_mask = cv2.dilate(seen.astype(np.uint8), np.ones((3, 3), np.uint8))
-    try:
-        rho, warp = cv2.findTransformECC(tmpl, obs, warp, cv2.MOTION_EUCLIDEAN,
-                                         (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 100, 1e-6), obs_mask, 5)
-    except cv2.error:
-        return RackPose("no_rack", "grid alignment did not converge")
+    obs_mask = cv2.dilate(raster.seen.astype(np.uint8), np.ones((3, 3), np.uint8))
+    rho, warp = cv2.findTransformECC(tmpl, raster.obs, warp, cv2.MOTION_EUCLIDEAN,
+                                     (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 100, 1e-6), obs_mask, 5)
+    return float(rho), warp
+
+
+def rack_transform(warp: np.ndarray, raster: PlateRaster, axes: PlateAxes, rack: RackModel) -> np.ndarray:
+    """``T_camera_rack`` (4x4) from the template's warp: the template centre is the rack centre on the plate, its
+    x axis the rack's, and the rack frame's origin lies ``top_height_mm`` below the plate (on the table)."""
+    H, W = raster.shape
     yaw = math.atan2(float(warp[1, 0]), float(warp[0, 0]))
     centre = warp @ np.array([W / 2, H / 2, 1.0])
-    ca, cb = a0 + centre[0] * res, b0 + centre[1] * res
-    x_r = math.cos(yaw) * e1 + math.sin(yaw) * e2
-    y_r = np.cross(n, x_r)
-    origin = o + ca * e1 + cb * e2 - top * n
-    T = make_transform(np.stack([x_r, y_r, n], axis=1), origin)
+    ca, cb = raster.a0 + centre[0] * raster.res_m, raster.b0 + centre[1] * raster.res_m
+    x_r = math.cos(yaw) * axes.e1 + math.sin(yaw) * axes.e2
+    y_r = np.cross(axes.normal, x_r)
+    origin = axes.origin + ca * axes.e1 + cb * axes.e2 - rack.top_height_mm / 1000 * axes.normal
+    return make_transform(np.stack([x_r, y_r, axes.normal], axis=1), origin)
 
-    # How much of the rack is in view: slot centres projected into the image.
-    uv, z = project_points(transform_points(T, rack.slot_centers().reshape(-1, 3)), K)
-    in_view = float(np.mean((z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < K.width) & (uv[:, 1] >= 0) & (uv[:, 1] < K.height)))
+
+def slots_in_view(T_camera_rack: np.ndarray, rack: RackModel, K: CameraIntrinsics) -> float:
+    """Share of the rack's slot centres in front of the camera that project inside the image."""
+    uv, z = project_points(transform_points(T_camera_rack, rack.slot_centers().reshape(-1, 3)), K)
+    return float(np.mean((z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < K.width) & (uv[:, 1] >= 0) & (uv[:, 1] < K.height)))
+
+
+def judge_pose(T: np.ndarray, rho: float, plate: Plane, in_view: float, rect: FootprintRect, rack: RackModel,
+               config: LocalizeConfig = LocalizeConfig()) -> RackPose:
+    """The fitted pose with its quality record, or "no_rack" (pose and quality kept) when the footprint is cut
+    short, too few slots are in view or the grid correlation is low."""
+    expected = (rack.size_mm[0] / config.grid_mm, rack.size_mm[1] / config.grid_mm)
+    measured = rect.sides
     quality = {
         "ecc": round(float(rho), 4),
         "plate_rms_mm": round(1000 * plate.rms, 3),
@@ -183,3 +245,33 @@ def localize_rack(frame: RGBDFrame, rack: RackModel, config: LocalizeConfig = Lo
         return RackPose("no_rack", f"no rack-like plate found (grid correlation {rho:.2f})", T, quality)
     return RackPose("ok", "", T, quality)
 
+
+def localize_rack(frame: RGBDFrame, rack: RackModel, config: LocalizeConfig = LocalizeConfig()) -> RackPose:
+    """Find the rack's top plate and its pose in ``frame`` (needs depth). Never raises for "no rack here"."""
+    if frame.depth_m is None:
+        return RackPose("no_rack", "frame has no depth; geometric localisation needs depth")
+    xyz = frame.xyz()
+    valid = np.isfinite(xyz[..., 2])
+    pts = xyz[:: config.stride, :: config.stride][valid[:: config.stride, :: config.stride]]
+    if len(pts) < config.min_plate_points:
+        return RackPose("no_rack", f"only {len(pts)} valid depth points")
+    try:
+        plate = fit_plate_plane(pts, rack, config)
+    except NoDataError as e:
+        return RackPose("no_rack", str(e))
+    axes = plate_axes(plate)
+    # Rasterise every valid point in plate coordinates: plate evidence = |h| small.
+    a, b, h = plate_coordinates(xyz[valid], axes)
+    on_plate = np.abs(h) < config.top_tolerance_m
+    if on_plate.sum() < config.min_plate_points:
+        return RackPose("no_rack", f"top plate too small ({int(on_plate.sum())} points)")
+    raster = rasterize_plate(a, b, h, on_plate, rack, config)
+    rect = footprint_rect(raster.footprint)
+    if rect is None:
+        return RackPose("no_rack", "no plate region found")
+    try:
+        rho, warp = align_plate(raster, rack, rect)
+    except cv2.error:
+        return RackPose("no_rack", "grid alignment did not converge")
+    T = rack_transform(warp, raster, axes, rack)
+    return judge_pose(T, rho, plate, slots_in_view(T, rack, frame.intrinsics), rect, rack, config)

@@ -10,7 +10,6 @@ from __future__ import annotations
 import json
 import os
 from dataclasses import dataclass
-from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
@@ -21,6 +20,7 @@ from cellsight.core.errors import InputError, NoDataError
 from cellsight.core.frame import RGBDFrame
 from cellsight.core.geometry import xyz_map
 from cellsight.core.instances import Instances
+from cellsight.models.runtime import cached_model
 from cellsight.segment.data import normalise_xyz
 from cellsight.segment.masknet.config import MaskNetConfig
 
@@ -137,7 +137,7 @@ class MaskNetSegmenter:
         return decode(cls[0], boxes[0], coef[0], protos[0], self.config.input_size, (w, h), self.decode_config)
 
 
-@lru_cache(maxsize=4)
 def cached_segmenter(folder: str | None = None) -> MaskNetSegmenter:
     """One loaded segmenter per model folder and process (``get_segmenter("masknet[:FOLDER]")``)."""
-    return MaskNetSegmenter(folder)
+    key = None if folder is None else str(Path(folder).resolve())
+    return cached_model("masknet", key, lambda: MaskNetSegmenter(folder))

@@ -113,57 +113,94 @@ def _build_parts(brand: hp.Brand, stage: str, rng: np.random.Generator, damaged:
                  misplaced: bool) -> tuple[list[Part], float]:
     """Parts present at ``stage`` and the reference surface height (mm, drive frame)."""
     b = _Builder(brand, rng)
-    L, rim = b.L, brand.rim_mm
     base_mat = _mat(brand.base_rgb, specular=0.25, roughness=0.45, metallic=True, texture="grain",
                     texture_scale_m=0.0008, texture_strength=0.12)
-    if stage == "pcb":  # the drive lies upside down: the casting's flat bottom with the board flush in its recess
-        b.add("base", [(prim.box((LENGTH_MM / 1000, WIDTH_MM / 1000, rim / 1000)), _T((0, 0, rim / 2)), base_mat)])
-        board = _mat(brand.pcb_rgb, specular=0.2, roughness=0.4, texture="speckle", texture_strength=0.1)
-        chips = [(prim.box((w / 1000, h / 1000, 0.0012)), _T((x, y, rim + 0.6)), _mat((22, 22, 26), specular=0.1))
-                 for x, y, w, h in ((-20, 10, 14, 14), (10, -12, 10, 8), (25, 15, 8, 12))]
-        b.add("pcb", [(prim.box((0.100, 0.072, 0.0016)), _T((-6, 0, rim - 0.8)), board), *chips])
-        m, T = hp.box_at((6.0, 32.0, 7.0), (LENGTH_MM / 2 - 4, -8), rim)
-        b.add("connector", [(m, T, _mat((25, 25, 28), specular=0.15))])
-        for xy in ((-52, -31), (-52, 31), (40, -31), (40, 31)):
-            b.screw(xy, rim)
-        return b.parts, rim
+    if stage == "pcb":
+        return _pcb_parts(b, base_mat), brand.rim_mm
     b.add("base", [(hp.base_mesh(brand), np.eye(4), base_mat)])
     if stage == "lid_on":
-        lid_mat = _mat(brand.lid_rgb, specular=0.5, roughness=0.25, metallic=True, texture="brushed",
-                       texture_scale_m=0.0005, texture_strength=0.08)
-        T_lid = _T((0, 0, rim + LID_MM / 2))
-        if damaged == "bent_lid":  # hinged up about its -x edge by a few degrees
-            a = math.radians(float(rng.uniform(3, 6)))
-            Ry = make_transform(Rotation.from_euler("y", -a).as_matrix())
-            T_lid = _T((-LENGTH_MM / 2, 0, rim)) @ Ry @ _T((LENGTH_MM / 2, 0, LID_MM / 2))
-        label = (prim.box((0.07, 0.045, 0.0001)), T_lid @ _T((8, 4, LID_MM / 2)), _mat(brand.label_rgb, specular=0.05))
-        lid_bodies = [(prim.box((LENGTH_MM / 1000, WIDTH_MM / 1000, LID_MM / 1000)), T_lid, lid_mat), label]
-        # Screw-like artefacts for the screw detector: empty screw holes (a screw already out) and round stickers.
-        art = np.random.default_rng([int(rng.integers(1 << 30)), 1])  # own stream: other draws stay unchanged
-        screws = []
-        if damaged != "bent_lid":
-            for xy in (*brand.lid_screws, L.platter_xy, L.pivot_xy):
-                if art.random() < 0.85:
-                    screws.append(xy)
-                else:
-                    lid_bodies.append((prim.cylinder(0.0013, 0.00005, segments=20, bottom=False),
-                                       T_lid @ _T((xy[0], xy[1], LID_MM / 2)), _mat((14, 14, 16))))
-        for _ in range(int(art.integers(0, 3))):
-            r = float(art.uniform(2.0, 3.5))
-            xy = (float(art.uniform(-60, 60)), float(art.uniform(-40, 40)))
-            lid_bodies.append((prim.cylinder(r / 1000, 0.00008, segments=32, bottom=False),
-                               T_lid @ _T((xy[0], xy[1], LID_MM / 2)),
-                               _mat(tuple(int(v) for v in art.integers(20, 240, 3)), specular=0.1)))
-        b.add("lid", lid_bodies)
-        for xy in screws:
-            b.screw(xy, rim + LID_MM)
-        return b.parts, rim + LID_MM
-    keep = {"lid_off": {"platter", "spindle_hub", "clamp", "head_stack", "actuator_magnet", "flex_cable",
-                        "parking_ramp", "air_filter"},
-            "no_platters": {"spindle_hub", "head_stack", "actuator_magnet", "flex_cable", "parking_ramp", "air_filter"},
-            "no_head_stack": {"spindle_hub", "parking_ramp", "air_filter"}, "bay": set()}[stage]
+        return _lid_on_parts(b, damaged), brand.rim_mm + LID_MM
+    _open_parts(b, stage_parts(stage, damaged, rng))
+    if misplaced and stage != "lid_off":
+        _misplaced_part(b)
+    return b.parts, brand.rim_mm
+
+
+def _pcb_parts(b: _Builder, base_mat: Material) -> list[Part]:
+    """The drive upside down: the casting's flat bottom with the board flush in its recess, connector, 4 screws."""
+    brand, rim = b.brand, b.brand.rim_mm
+    b.add("base", [(prim.box((LENGTH_MM / 1000, WIDTH_MM / 1000, rim / 1000)), _T((0, 0, rim / 2)), base_mat)])
+    board = _mat(brand.pcb_rgb, specular=0.2, roughness=0.4, texture="speckle", texture_strength=0.1)
+    chips = [(prim.box((w / 1000, h / 1000, 0.0012)), _T((x, y, rim + 0.6)), _mat((22, 22, 26), specular=0.1))
+             for x, y, w, h in ((-20, 10, 14, 14), (10, -12, 10, 8), (25, 15, 8, 12))]
+    b.add("pcb", [(prim.box((0.100, 0.072, 0.0016)), _T((-6, 0, rim - 0.8)), board), *chips])
+    m, T = hp.box_at((6.0, 32.0, 7.0), (LENGTH_MM / 2 - 4, -8), rim)
+    b.add("connector", [(m, T, _mat((25, 25, 28), specular=0.15))])
+    for xy in ((-52, -31), (-52, 31), (40, -31), (40, 31)):
+        b.screw(xy, rim)
+    return b.parts
+
+
+def lid_pose(rim_mm: float, bent_deg: float | None = None) -> np.ndarray:
+    """T_drive_lid (lid centre) of a lid resting on the rim, or hinged up about its -x edge by ``bent_deg``."""
+    if bent_deg is None:
+        return _T((0, 0, rim_mm + LID_MM / 2))
+    a = math.radians(bent_deg)
+    Ry = make_transform(Rotation.from_euler("y", -a).as_matrix())
+    return _T((-LENGTH_MM / 2, 0, rim_mm)) @ Ry @ _T((LENGTH_MM / 2, 0, LID_MM / 2))
+
+
+def _lid_on_parts(b: _Builder, damaged: str | None) -> list[Part]:
+    """The closed drive: the lid (label, screw-like artefacts) and its screws."""
+    brand, rng, rim = b.brand, b.rng, b.brand.rim_mm
+    lid_mat = _mat(brand.lid_rgb, specular=0.5, roughness=0.25, metallic=True, texture="brushed",
+                   texture_scale_m=0.0005, texture_strength=0.08)
+    T_lid = lid_pose(rim, float(rng.uniform(3, 6)) if damaged == "bent_lid" else None)
+    label = (prim.box((0.07, 0.045, 0.0001)), T_lid @ _T((8, 4, LID_MM / 2)), _mat(brand.label_rgb, specular=0.05))
+    lid_bodies = [(prim.box((LENGTH_MM / 1000, WIDTH_MM / 1000, LID_MM / 1000)), T_lid, lid_mat), label]
+    # Screw-like artefacts for the screw detector: empty screw holes (a screw already out) and round stickers.
+    art = np.random.default_rng([int(rng.integers(1 << 30)), 1])  # own stream: other draws stay unchanged
+    screws = []
+    if damaged != "bent_lid":
+        for xy in (*brand.lid_screws, b.L.platter_xy, b.L.pivot_xy):
+            if art.random() < 0.85:
+                screws.append(xy)
+            else:
+                lid_bodies.append((prim.cylinder(0.0013, 0.00005, segments=20, bottom=False),
+                                   T_lid @ _T((xy[0], xy[1], LID_MM / 2)), _mat((14, 14, 16))))
+    for _ in range(int(art.integers(0, 3))):
+        r = float(art.uniform(2.0, 3.5))
+        xy = (float(art.uniform(-60, 60)), float(art.uniform(-40, 40)))
+        lid_bodies.append((prim.cylinder(r / 1000, 0.00008, segments=32, bottom=False),
+                           T_lid @ _T((xy[0], xy[1], LID_MM / 2)),
+                           _mat(tuple(int(v) for v in art.integers(20, 240, 3)), specular=0.1)))
+    b.add("lid", lid_bodies)
+    for xy in screws:
+        b.screw(xy, rim + LID_MM)
+    return b.parts
+
+
+#: Parts inside the open drive at each stage after the lid is off.
+_OPEN_STAGE_PARTS = {
+    "lid_off": frozenset({"platter", "spindle_hub", "clamp", "head_stack", "actuator_magnet", "flex_cable",
+                          "parking_ramp", "air_filter"}),
+    "no_platters": frozenset({"spindle_hub", "head_stack", "actuator_magnet", "flex_cable", "parking_ramp",
+                              "air_filter"}),
+    "no_head_stack": frozenset({"spindle_hub", "parking_ramp", "air_filter"}), "bay": frozenset(),
+}
+
+
+def stage_parts(stage: str, damaged: str | None, rng: np.random.Generator) -> set[str]:
+    """Part names inside the open drive at ``stage``; ``damaged == "missing"`` drops one of them (drawn)."""
+    keep = set(_OPEN_STAGE_PARTS[stage])
     if damaged == "missing" and keep:
         keep = keep - {sorted(keep)[int(rng.integers(len(keep)))]}
+    return keep
+
+
+def _open_parts(b: _Builder, keep: set[str]) -> None:
+    """The open drive's parts named in ``keep``, stacked on the base casting."""
+    brand, L = b.brand, b.L
     (px, py), (qx, qy) = L.platter_xy, L.pivot_xy
     top = L.platter_top(brand.platters - 1)
     if "platter" in keep:
@@ -183,18 +220,7 @@ def _build_parts(brand: hp.Brand, stage: str, rng: np.random.Generator, damaged:
             b.screw(xy, hub_top + 1.2, 3.5 if n else 5.0)
     arm_z = (top + 1.0) if "platter" in keep else L.platter_z0 + 6.0
     if "head_stack" in keep:
-        yaw = float(rng.uniform(195, 215))  # arm pointing from the pivot over the platter
-        dark = _mat((90, 92, 98), specular=0.5, roughness=0.3, metallic=True)
-        c, s = math.cos(math.radians(yaw)), math.sin(math.radians(yaw))
-        arm_len = brand.arm_len_mm
-        arm = (prim.box((arm_len / 1000, 0.008, 0.0015)), _T((qx + c * arm_len / 2, qy + s * arm_len / 2, arm_z), yaw),
-               dark)
-        pivot = (prim.cylinder(0.006, (arm_z + 2.5 - brand.floor_mm - 8.0) / 1000, segments=32),
-                 _T((qx, qy, brand.floor_mm + 8.0)), b.metal)
-        coil = (prim.box((0.016, 0.02, 0.003)), _T((qx - c * 12, qy - s * 12, arm_z - 1.5), yaw),
-                _mat((170, 110, 50), specular=0.3, roughness=0.3))
-        b.add("head_stack", [arm, pivot, coil])
-        b.screw((qx, qy), arm_z + 2.5, 4.0)
+        _head_stack(b, arm_z)
     if "actuator_magnet" in keep:
         mx, my = brand.magnet_mm
         # Beside the pivot (its screw stays visible), over the coil, inside the actuator bay.
@@ -211,22 +237,42 @@ def _build_parts(brand: hp.Brand, stage: str, rng: np.random.Generator, damaged:
     if "air_filter" in keep:
         m, T = hp.box_at((5.0, 14.0, 6.0), (LENGTH_MM / 2 - 9.0, 13.0), brand.floor_mm + 4.0)  # actuator bay corner
         b.add("air_filter", [(m, T, _mat((232, 232, 226), specular=0.05, texture="grain", texture_strength=0.2))])
-    if misplaced and stage != "lid_off":  # a removed part left lying on top, tilted on whatever is below it
-        kind = ["platter", "clamp", "actuator_magnet"][int(rng.integers(3))]
-        xy = (float(rng.uniform(-45, 45)), float(rng.uniform(-30, 30)))
-        axis = rng.normal(size=2)
-        tilt = Rotation.from_rotvec(np.r_[axis / np.linalg.norm(axis), 0] * math.radians(2.0)).as_matrix()
-        if kind == "platter":
-            mesh = prim.annulus(0.0125, L.platter_r / 1000, L.platter_t / 1000, segments=96)
-            mat = _mat((190, 192, 196), specular=0.9, roughness=0.06, metallic=True)
-        elif kind == "clamp":
-            mesh, mat = prim.annulus(0.005, 0.015, 0.0012, segments=48), b.metal
-        else:
-            mesh = prim.box((brand.magnet_mm[0] / 1000, brand.magnet_mm[1] / 1000, 0.003)).transformed(_T((0, 0, 1.5)))
-            mat = _mat((120, 122, 128), specular=0.6, roughness=0.2, metallic=True)
-        T = _T((xy[0], xy[1], rim + 2.0)) @ make_transform(tilt)
-        b.add(kind, [(mesh, T, mat)], misplaced=True)
-    return b.parts, rim
+
+
+def _head_stack(b: _Builder, arm_z: float) -> None:
+    """The actuator arm (pointing from the pivot over the platter at a drawn yaw), pivot, coil and pivot screw."""
+    brand, (qx, qy) = b.brand, b.L.pivot_xy
+    yaw = float(b.rng.uniform(195, 215))  # arm pointing from the pivot over the platter
+    dark = _mat((90, 92, 98), specular=0.5, roughness=0.3, metallic=True)
+    c, s = math.cos(math.radians(yaw)), math.sin(math.radians(yaw))
+    arm_len = brand.arm_len_mm
+    arm = (prim.box((arm_len / 1000, 0.008, 0.0015)), _T((qx + c * arm_len / 2, qy + s * arm_len / 2, arm_z), yaw),
+           dark)
+    pivot = (prim.cylinder(0.006, (arm_z + 2.5 - brand.floor_mm - 8.0) / 1000, segments=32),
+             _T((qx, qy, brand.floor_mm + 8.0)), b.metal)
+    coil = (prim.box((0.016, 0.02, 0.003)), _T((qx - c * 12, qy - s * 12, arm_z - 1.5), yaw),
+            _mat((170, 110, 50), specular=0.3, roughness=0.3))
+    b.add("head_stack", [arm, pivot, coil])
+    b.screw((qx, qy), arm_z + 2.5, 4.0)
+
+
+def _misplaced_part(b: _Builder) -> None:
+    """A removed part (platter, clamp or magnet, drawn) left lying on top, tilted on whatever is below it."""
+    brand, rng, L = b.brand, b.rng, b.L
+    kind = ["platter", "clamp", "actuator_magnet"][int(rng.integers(3))]
+    xy = (float(rng.uniform(-45, 45)), float(rng.uniform(-30, 30)))
+    axis = rng.normal(size=2)
+    tilt = Rotation.from_rotvec(np.r_[axis / np.linalg.norm(axis), 0] * math.radians(2.0)).as_matrix()
+    if kind == "platter":
+        mesh = prim.annulus(0.0125, L.platter_r / 1000, L.platter_t / 1000, segments=96)
+        mat = _mat((190, 192, 196), specular=0.9, roughness=0.06, metallic=True)
+    elif kind == "clamp":
+        mesh, mat = prim.annulus(0.005, 0.015, 0.0012, segments=48), b.metal
+    else:
+        mesh = prim.box((brand.magnet_mm[0] / 1000, brand.magnet_mm[1] / 1000, 0.003)).transformed(_T((0, 0, 1.5)))
+        mat = _mat((120, 122, 128), specular=0.6, roughness=0.2, metallic=True)
+    T = _T((xy[0], xy[1], brand.rim_mm + 2.0)) @ make_transform(tilt)
+    b.add(kind, [(mesh, T, mat)], misplaced=True)
 
 
 def _rng(seed: int, index: int, *stream: int) -> np.random.Generator:

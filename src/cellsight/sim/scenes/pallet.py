@@ -22,6 +22,7 @@ import cv2
 import numpy as np
 
 from cellsight.core.errors import UsageError
+from cellsight.core.geometry import project_points
 from cellsight.core.transforms import invert, make_transform, rotation_about
 from cellsight.sim import primitives as prim
 from cellsight.sim.render import RenderConfig
@@ -261,8 +262,7 @@ class PalletScene:
             g = T_cw[:3, :3] @ self.grasp_world(pid) + T_cw[:3, 3]
             vis = int(counts[pid]) if pid < len(counts) else 0
             full = self._silhouette_px(pid, T_cw, K) if vis else 0.0
-            per[str(pid)] = {"grasp_camera_m": _r(g), "grasp_px": _r([K.fx * g[0] / g[2] + K.cx,
-                                                                       K.fy * g[1] / g[2] + K.cy]),
+            per[str(pid)] = {"grasp_camera_m": _r(g), "grasp_px": _r(project_points(g, K)[0][0]),
                              "visible_px": vis, "visible_fraction": round(min(vis / full, 1.0), 4) if full else 0.0}
         return {"T_world_camera": np.round(view.T_world_camera, 9).tolist(),
                 "T_robot_camera": np.round(self.T_robot_camera(view), 9).tolist(), "parts": per}
@@ -273,8 +273,8 @@ class PalletScene:
         m = self.part_mesh(pid)
         P = (m.vertices @ self.parts[pid].T_world_part[:3, :3].T + self.parts[pid].T_world_part[:3, 3])
         P = P @ T_cw[:3, :3].T + T_cw[:3, 3]
-        uv = np.stack([K.fx * P[:, 0] / P[:, 2] + K.cx + K.width / 2,
-                       K.fy * P[:, 1] / P[:, 2] + K.cy + K.height / 2], 1)
+        # Image pixels shifted by half the image size: the image sits in the middle of the canvas.
+        uv = project_points(P, K)[0] + np.array([K.width / 2, K.height / 2])
         canvas = np.zeros((int(2 * K.height * scale), int(2 * K.width * scale)), np.uint8)
         tri = np.round(uv[m.triangles] * scale * 4).astype(np.int32)  # 2 fractional bits
         cv2.fillPoly(canvas, list(tri), 1, shift=2)

@@ -17,6 +17,7 @@ from scipy.spatial.transform import Rotation
 
 from cellsight.core.camera import CameraIntrinsics
 from cellsight.core.errors import UsageError
+from cellsight.core.geometry import project_points
 from cellsight.core.rack import RackModel
 from cellsight.core.transforms import invert, make_transform
 from cellsight.sim import primitives as prim
@@ -283,7 +284,8 @@ class TubeRackScene:
             p = T_cam_world @ np.append(Tw[:3, :3] @ t.cap_center_rack + Tw[:3, 3], 1.0)
             if p[2] <= 0:
                 continue
-            u, v = K.fx * p[0] / p[2] + K.cx, K.fy * p[1] / p[2] + K.cy
+            uv, _ = project_points(p[None, :3], K)
+            u, v = uv[0]
             px[t.row][t.col] = [round(float(u), 3), round(float(v), 3)]
             iu, iv = int(round(u)), int(round(v))
             inside = 0 <= iu < K.width and 0 <= iv < K.height
@@ -410,7 +412,7 @@ def write_tuberack_scan(out_dir: str | Path, seed: int, index: int, config: Tube
     for k, view in enumerate(views):
         cap = capture(renderer, view, sensor, trs.config.render, _rng(seed, index, _SENSOR, k))
         vgt = trs.view_ground_truth(view, cap.instance_ids)
-        write_capture(cap, out / view.name, {"scene_index": index, "seed": seed, **vgt})
+        write_capture(cap, out / view.name, {"scene_index": index, "seed": seed})  # ground truth: gt.json only
         gt["views"][view.name] = vgt
     trs.rack.to_yaml(out / "rack.yaml")
     write_json(out / "gt.json", gt)
