@@ -151,3 +151,90 @@ def test_cli_sim_and_calibrate(tmp_path, capsys):
     assert main(args) == 3
     err = capsys.readouterr().err
     assert err.startswith("error:") and "robot poses" in err and "Traceback" not in err
+
+
+def _poses_without_motion(kind, rng, n=6):
+    if kind == "identical":
+        return [np.eye(4)] * n
+    if kind == "translations":
+        return [make_transform(None, rng.uniform(-0.3, 0.3, 3)) for _ in range(n)]
+    if kind == "tiny_rotations":
+        return [make_transform(Rotation.from_rotvec(rng.normal(0, 0.005, 3)).as_matrix(), rng.uniform(-0.3, 0.3, 3))
+                for _ in range(n)]
+    axis = Rotation.random(random_state=rng).apply([0, 0, 1])  # one (arbitrary) axis, any angles
+    return [make_transform(Rotation.from_rotvec(axis * a).as_matrix(), rng.uniform(-0.3, 0.3, 3))
+            for a in np.linspace(-1.0, 1.0, n)]
+
+
+@pytest.mark.parametrize("mode", ["eye_in_hand", "eye_to_hand"])
+@pytest.mark.parametrize("kind, message", [
+    ("identical", "do not rotate"), ("translations", "do not rotate"), ("tiny_rotations", "do not rotate"),
+    ("one_axis", "all rotate about the same axis"),
+])
+def test_poses_without_enough_motion_are_degenerate(kind, message, mode):
+    """Every method used to return a T labelled ok (residual 0) for these; AX = XB has no unique solution."""
+    rng = np.random.default_rng(7)
+    X, Y = _random_T(rng, 0.1), _random_T(rng, 0.5)
+    A = _poses_without_motion(kind, rng)
+    B = [invert(X) @ (invert(a) if mode == "eye_in_hand" else a) @ Y for a in A]
+    with pytest.raises(InputError, match=f"degenerate: the robot poses {message}"):
+        calibrate_handeye(A, B, mode)
+
+
+def test_board_poses_without_motion_are_degenerate_too():
+    rng = np.random.default_rng(8)
+    A = [_random_T(rng) for _ in range(6)]
+    with pytest.raises(InputError, match="the board poses seen in f do not rotate"):
+        calibrate_handeye(A, [np.eye(4)] * 6, names=("robot poses", "board poses seen in f"))
+
+
+def test_translations_must_be_metres():
+    rng = np.random.default_rng(9)
+    A = [_random_T(rng) for _ in range(5)]
+    A[3] = make_transform(A[3][:3, :3], [450.0, 0, 300])  # millimetres
+    with pytest.raises(InputError, match="robot poses: pose 3 is 450 m from the origin"):
+        calibrate_handeye(A, A)
+
+
+@pytest.mark.parametrize("entry, message", [
+    ({"xyz": [0, 0, 0]}, "pose 1 has no quat_xyzw"),
+    ({"quat_xyzw": [0, 0, 0, 1]}, "pose 1 has no xyz"),
+    ({"xyz": [0, 0], "quat_xyzw": [0, 0, 0, 1]}, "pose 1: xyz must have 3 values, got 2"),
+    ({"xyz": [0, 0, 0], "quat_xyzw": [0, 0, 1]}, "pose 1: quat_xyzw must have 4 values, got 3"),
+    ({"xyz": [0, 0, "a"], "quat_xyzw": [0, 0, 0, 1]}, r"pose 1: xyz\[2\] must be a number"),
+    ({"xyz": [0, 0, 0], "quat_xyzw": [0, 0, 0, 0]}, "pose 1: quaternion must be"),
+])
+def test_pose_json_entries_are_checked(entry, message, tmp_path):
+    ok = {"xyz": [0, 0, 0], "quat_xyzw": [0, 0, 0, 1]}
+    (tmp_path / "p.json").write_text(json.dumps([ok, entry]))
+    with pytest.raises(InputError, match=message):
+        load_poses(tmp_path / "p.json")
+
+
+def test_pose_csv_bom_and_errors(tmp_path):
+    (tmp_path / "p.csv").write_text("\ufeffx,y,z,qx,qy,qz,qw\n0,0,0,0,0,0,1\n", encoding="utf-8")
+    assert np.allclose(load_poses(tmp_path / "p.csv")[0], np.eye(4))
+    (tmp_path / "q.csv").write_text("x,y,z,qx,qy,qz,qw\n0,0,0,0,0,0,1\n0,0,0,0,0,0\n")
+    with pytest.raises(InputError, match="line 3: expected numbers"):
+        load_poses(tmp_path / "q.csv")
+    (tmp_path / "b.csv").write_bytes(b"\xff\xfe\x00\x01")
+    with pytest.raises(InputError, match="not a text CSV"):
+        load_poses(tmp_path / "b.csv")
+
+
+@pytest.mark.parametrize("text, message", [
+    ("squares_x: 7.5\nsquares_y: 5\nsquare_length_m: 0.04\nmarker_length_m: 0.03\n", "squares_x must be an integer"),
+    ("squares_x: 7\nsquares_y: 5\nsquare_length_m: .nan\nmarker_length_m: 0.03\n", "square_length_m must be finite"),
+    ("squares_x: 20\nsquares_y: 20\nsquare_length_m: 0.04\nmarker_length_m: 0.03\n", "needs 200 markers"),
+    ("squares_x: 7\nsquares_y: 5\nsquare_length_m: 0.04\nmarker_length_m: 0.03\ndictionary: board\n",
+     "unknown ArUco dictionary"),
+    ("squares_x: 7\n", r"missing field\(s\) squares_y"),
+    ("- 7\n", "expected a mapping"),
+])
+def test_board_yaml_is_strict(text, message, tmp_path):
+    (tmp_path / "b.yaml").write_text(text)
+    with pytest.raises(ConfigError, match=message):
+        CharucoSpec.from_yaml(tmp_path / "b.yaml")
+    (tmp_path / "bin.yaml").write_bytes(b"\xff\xfe\x00")
+    with pytest.raises(ConfigError, match="not a text file"):
+        CharucoSpec.from_yaml(tmp_path / "bin.yaml")

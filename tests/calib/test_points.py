@@ -134,3 +134,73 @@ def test_cli_bad_input_exits_3(tmp_path, capsys):
     err = capsys.readouterr().err
     assert err.startswith("error:") and err.count("\n") == 1
     assert main(["calibrate", "points", str(tmp_path / "nope.csv"), "--out", str(tmp_path / "T.json")]) == 3
+
+
+def _loo_by_refitting(P, Q, method):
+    from cellsight.calib.points import fit, fit_pinv
+
+    out = []
+    for i in range(len(P)):
+        m = np.arange(len(P)) != i
+        T = fit_pinv(P[m], Q[m]) if method == "pinv" else fit(P[m], Q[m], method)
+        out.append(1000 * np.linalg.norm(apply(T, P[i:i + 1]) - Q[i:i + 1]))
+    return np.array(out)
+
+
+@pytest.mark.parametrize("method", ["kabsch", "umeyama", "pinv"])
+@pytest.mark.parametrize("layout", ["volume", "plane", "plane_plus_one"])
+def test_leave_one_out_formula_equals_refitting(method, layout):
+    from cellsight.calib.points import leave_one_out_mm
+
+    _, P, Q = _truth(seed=4, n=12, sigma=0.002, scale=1.2 if method == "umeyama" else 1.0)
+    if layout != "volume":
+        P[:, 2] = 1.2  # coplanar camera points (a board on a table)
+    if layout == "plane_plus_one":
+        P[0, 2] = 1.0  # for pinv, the only off-plane pair has leverage 1: its prediction needs a real refit
+    Q[3] += [0.01, 0, 0]
+    np.testing.assert_allclose(leave_one_out_mm(P, Q, method), _loo_by_refitting(P, Q, method), rtol=1e-7, atol=1e-9)
+
+
+def test_absurd_coordinates_and_thresholds_are_refused():
+    _, P, Q = _truth()
+    with pytest.raises(InputError, match="camera point of pair 0 is .* beyond 100 m .*metres"):
+        calibrate_points(P * 1e200, Q)
+    with pytest.raises(InputError, match="robot point of pair 2"):
+        Q2 = Q.copy()
+        Q2[2] = [0, 0, 1200.0]  # millimetres
+        calibrate_points(P, Q2)
+    for bad in (float("nan"), float("inf"), 0.0):
+        with pytest.raises(UsageError, match="RANSAC threshold"):
+            calibrate_points(P, Q, ransac=True, threshold_mm=bad)
+
+
+def test_csv_bom_blank_lines_and_trailing_separators(tmp_path):
+    _, P, Q = _truth(n=5)
+    text = _write_csv(tmp_path / "a.csv", P, Q).read_text()
+    lines = text.splitlines()
+    (tmp_path / "b.csv").write_text("\ufeff" + lines[0] + ",,\n" + "\n\n".join(f"{x},," for x in lines[1:]) + "\n",
+                                    encoding="utf-8")
+    cam, rob = read_pairs_csv(tmp_path / "b.csv")
+    assert np.allclose(cam, P, atol=1e-9) and np.allclose(rob, Q, atol=1e-9)
+    (tmp_path / "c.csv").write_text(lines[0] + "\n" + lines[1] + ",7\n")
+    with pytest.raises(InputError, match="line 2 has 7 values but the header has 6"):
+        read_pairs_csv(tmp_path / "c.csv")
+
+
+def test_load_handeye_refuses_absurd_transforms(tmp_path):
+    from cellsight.calib.points import load_handeye
+    from cellsight.core.errors import ConfigError
+
+    p = tmp_path / "T.json"
+    far = np.eye(4)
+    far[:3, 3] = [450.0, 0, 0]  # millimetres
+    p.write_text(json.dumps({"T_robot_camera": far.tolist()}))
+    with pytest.raises(ConfigError, match="translation 450 m is beyond 100 m"):
+        load_handeye(p)
+    gain = np.eye(4)
+    gain[0, 0] = 1e6
+    p.write_text(json.dumps({"T_robot_camera": gain.tolist(), "method": "pinv"}))
+    with pytest.raises(ConfigError, match="3x3 block"):
+        load_handeye(p)
+    p.write_text(json.dumps({"T_robot_camera": np.eye(4).tolist(), "method": "pinv"}))
+    assert np.array_equal(load_handeye(p), np.eye(4))

@@ -86,14 +86,16 @@ def test_plan_without_handeye_has_no_robot_frame(pallet, tmp_path, capsys):
     assert d["instances"] and all(i["grasp_robot_m"] is None for i in d["instances"])
 
 
-def test_plan_on_an_empty_pallet_is_ok_and_empty(tmp_path, capsys):
+def test_plan_on_an_empty_pallet_is_no_parts_and_empty(tmp_path, capsys):
+    """Issue 24: no product in view is status no_parts, an empty pick order and exit 0."""
     assert main(["-q", "sim", "pallet", "--out", str(tmp_path / "e"), "--layers", "0", "--top", "0",
                  "--scale", "0.5"]) == 0
     out = tmp_path / "plan.json"
     rc, so, se = run(capsys, ["depalletize", "plan", str(tmp_path / "e" / "pallet_00000" / "station0"),
                               "--out", str(out)])
-    assert rc == 0 and json.loads(out.read_text()) == {**json.loads(out.read_text()), "status": "ok",
+    assert rc == 0 and json.loads(out.read_text()) == {**json.loads(out.read_text()), "status": "no_parts",
                                                        "instances": [], "pick_order": []}
+    assert "no_parts" in so
 
 
 def one_error(capsys, argv: list[str], code: int = 3) -> str:

@@ -128,6 +128,16 @@ def test_gaps_json_contract_and_accuracy(scene, tmp_path, capsys):
     frame = load_frame(scene / "rgbd")
     lib = detect_gaps(frame)
     assert [g["volume_cm3"] for g in doc["gaps"]] == [round(g.volume_cm3, 4) for g in lib.gaps]
+    n, off = np.array(doc["support_plane"]["normal_camera"]), doc["support_plane"]["offset_m"]
+    assert np.isclose(np.linalg.norm(n), 1, atol=1e-5) and np.allclose(n, lib.plane_normal, atol=1e-6)
+    assert abs(off - lib.plane_d) < 1e-6
+    import cv2
+
+    from cellsight.core.classes import TABLE_CLASS
+
+    table = cv2.imread(str(scene / "rgbd" / "classes.png"), cv2.IMREAD_UNCHANGED) == TABLE_CLASS
+    P = frame.xyz()[table & frame.valid_depth()]
+    assert np.median(np.abs(P @ n + off)) < 0.002  # the support plane is the table the drive lies on
     for g in doc["gaps"]:
         assert len(g["center_camera_m"]) == 3 and np.array(g["bounds_camera_m"]).shape == (2, 3)
         (lo, hi), c = np.array(g["bounds_camera_m"]), np.array(g["center_camera_m"])

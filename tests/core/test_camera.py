@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from cellsight.core.camera import MAX_IMAGE_SIDE, CameraIntrinsics
+from cellsight.core.camera import FOCAL_RANGE_PX, MAX_IMAGE_SIDE, MAX_PRINCIPAL_POINT_PX, CameraIntrinsics
 from cellsight.core.errors import ConfigError
 from cellsight.core.geometry import project_points
 
@@ -68,6 +68,12 @@ BAD = [
     ({"cy": float("-inf")}, "cy must be finite"),
     ({"distortion": (0.1, 0.2, 0.3)}, "distortion must have 4, 5, 8, 12 or 14"),
     ({"distortion": (0.1, float("nan"), 0, 0, 0)}, "distortion coefficients must be finite"),
+    ({"distortion": (1e300, 0, 0, 0, 0)}, "distortion coefficients must be within"),
+    ({"width": True}, "width must be a positive integer"),
+    ({"fx": "600"}, "fx must be a number"),
+    ({"fx": 1e300}, "fx 1e\\+300 px is outside the plausible"),
+    ({"fy": 1e-300}, "fy 1e-300 px is outside the plausible"),
+    ({"cx": -1e300}, "cx -1e\\+300 px is further than"),
 ]
 
 
@@ -78,15 +84,41 @@ def test_invalid_intrinsics_raise_config_error(override, message):
         CameraIntrinsics(**kw)
 
 
+def test_focal_and_principal_point_bounds_are_inclusive():
+    lo, hi = FOCAL_RANGE_PX
+    assert CameraIntrinsics(64, 48, lo, hi, -MAX_PRINCIPAL_POINT_PX, MAX_PRINCIPAL_POINT_PX).fx == lo
+
+
+@pytest.mark.parametrize("field, value, message", [
+    ("width", float("inf"), "width must be an integer, got inf"),
+    ("width", 640.5, "width must be an integer, got 640.5"),
+    ("width", "640", "width must be an integer, got '640'"),
+    ("height", False, "height must be an integer, got False"),
+    ("fx", float("nan"), "fx must be finite, got nan"),
+    ("cy", True, "cy must be a number, got True"),
+    ("distortion", "0 0 0 0", "distortion must be a list of numbers"),
+])
+def test_from_dict_is_strict_and_names_the_field(field, value, message):
+    d = {"width": 640, "height": 480, "fx": 600, "fy": 600, "cx": 319.5, "cy": 239.5, field: value}
+    with pytest.raises(ConfigError, match="^cam.json: " + message.replace("(", r"\(")):
+        CameraIntrinsics.from_dict(d, source="cam.json")
+
+
+def test_from_dict_accepts_integral_floats_for_sizes():
+    K = CameraIntrinsics.from_dict({"width": 640.0, "height": 480, "fx": 600, "fy": 600, "cx": 319.5, "cy": 239.5})
+    assert (K.width, K.height) == (640, 480) and isinstance(K.width, int)
+
+
 def test_max_side_is_accepted():
     assert CameraIntrinsics(MAX_IMAGE_SIDE, 1, 1.0, 1.0, 0.0, 0.0).width == MAX_IMAGE_SIDE
 
 
 @pytest.mark.parametrize("d, message", [
     ({"width": 640, "height": 480, "fx": 600}, r"src\.json: missing field\(s\) fy, cx, cy"),
-    ({"width": 640, "height": 480, "fx": "six hundred", "fy": 1, "cx": 1, "cy": 1}, "must be numbers"),
-    ({"width": None, "height": 480, "fx": 1, "fy": 1, "cx": 1, "cy": 1}, "must be numbers"),
-    ({"width": 640, "height": 480, "fx": 1, "fy": 1, "cx": 1, "cy": 1, "distortion": [1, "x", 0, 0]}, "numbers"),
+    ({"width": 640, "height": 480, "fx": "six hundred", "fy": 1, "cx": 1, "cy": 1}, "src.json: fx must be a number"),
+    ({"width": None, "height": 480, "fx": 1, "fy": 1, "cx": 1, "cy": 1}, "src.json: width must be an integer"),
+    ({"width": 640, "height": 480, "fx": 1, "fy": 1, "cx": 1, "cy": 1, "distortion": [1, "x", 0, 0]},
+     r"distortion\[1\] must be a number"),
     ({"width": 640, "height": 480, "fx": -1, "fy": 1, "cx": 1, "cy": 1}, "focal lengths must be positive"),
 ])
 def test_from_dict_errors(d, message):

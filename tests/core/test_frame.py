@@ -163,3 +163,25 @@ def test_npz_with_separate_fields_and_depth_m(tmp_path):
     np.savez(tmp_path / "b.npz", depth=np.full(K.shape, 7, np.uint8), K=K.matrix)
     with pytest.raises(InputError, match="8-bit"):
         load_frame(tmp_path / "b.npz")
+
+
+def test_npz_depth_m_non_finite_is_no_measurement(tmp_path):
+    d = np.full(K.shape, 0.8)
+    d[0, 0], d[0, 1], d[0, 2] = np.inf, 1e300, -np.inf  # 1e300 overflows float32 to inf
+    np.savez(tmp_path / "a.npz", depth_m=d, K=K.matrix)
+    f = load_frame(tmp_path / "a.npz")
+    assert np.isnan(f.depth_m[0, :3]).all() and np.isfinite(f.depth_m[1:]).all()
+    assert f.depth_m.dtype == np.float32
+
+
+@pytest.mark.parametrize("arrays, message", [
+    ({"K": np.eye(2), "depth_m": np.ones((24, 32))}, r"K must be a 3x3 matrix \(9 values\)"),
+    ({"K": np.diag([30.0, 30.0, 2.0]), "depth_m": np.ones((24, 32))}, "K must be a pinhole matrix"),
+    ({"K": np.eye(3) * 30, "depth_m": np.ones((24, 32), np.int16)}, "depth_m must be float metres"),
+    ({"width": np.arange(3), "height": 24, "fx": 30.0, "fy": 30.0, "cx": 1.0, "cy": 1.0, "depth_m": np.ones((24, 32))},
+     r"width must be a single value, got an array of shape \(3,\)"),
+])
+def test_npz_fields_are_checked_with_the_file_named(tmp_path, arrays, message):
+    np.savez(tmp_path / "b.npz", **arrays)
+    with pytest.raises(InputError, match=f"b.npz: {message}"):
+        load_frame(tmp_path / "b.npz")

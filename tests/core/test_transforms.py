@@ -136,3 +136,14 @@ def test_look_at_points_camera_z_at_target():
 def test_look_at_up_parallel_to_view():
     with pytest.raises(InputError, match="parallel"):
         look_at([0, 0, 1], [0, 0, 0], up=[0, 0, 1])
+
+
+@pytest.mark.parametrize("xyz, q, message", [
+    ([0, 0], [0, 0, 0, 1], "xyz must be 3 finite numbers"),
+    ([0, 0, np.nan], [0, 0, 0, 1], "xyz must be 3 finite numbers"),
+    ([0, 0, "a"], [0, 0, 0, 1], "lists of numbers"),
+    ([0, 0, 0], [0, 0, 1], "quaternion must be 4 finite numbers"),
+])
+def test_from_xyz_quat_rejects_malformed_input(xyz, q, message):
+    with pytest.raises(InputError, match=message):
+        from_xyz_quat(xyz, q)

@@ -51,3 +51,36 @@ def test_real_bin_frames_through_the_foundation(sub, i, tmp_path):
     assert tilt < 1.0, tilt  # measured 0.08-0.21 deg
     assert abs(plane.d) < 0.02 and len(plane.inliers) > 0.8 * len(low)
     assert plane.rms < 0.002  # measured 0.56-0.82 mm
+
+
+@pytest.mark.parametrize("segmenter", ["depth", "masknet"])
+@pytest.mark.parametrize("sub", ["dex-net_4.0", "fcgqcnn"])
+@pytest.mark.parametrize("i", range(5))
+def test_no_camshaft_is_planned_in_a_real_bin_of_household_objects(segmenter, sub, i):
+    """Issue 24: a bin of household objects holds no camshaft; whatever the segmenter proposes, the 3-D product check
+    refuses it and the frame comes back as no_parts with an empty pick order (the robot acts on nothing)."""
+    from cellsight.cells.depalletize import PlanConfig, plan_frame
+
+    f = _frame(i, sub)
+    plan = plan_frame(f, PlanConfig(segmenter=segmenter), f.T_world_camera)  # world z up, as a robot base
+    assert plan.pick_order == [] and plan.status == "no_parts"
+    assert all(g.reason.startswith("not a camshaft") for g in plan.grasps)
+    doc = plan.to_json()
+    assert doc["status"] == "no_parts" and all(not d["product_check"]["ok"] for d in doc["instances"])
+
+
+@pytest.mark.parametrize("sub", ["dex-net_4.0", "fcgqcnn"])
+@pytest.mark.parametrize("i", range(5))
+def test_gaps_support_plane_is_the_bin_floor(sub, i):
+    """Issue 24: the support is the lowest extended plane (the bin floor), not the top of a box in the heap; within
+    2 degrees of level (world z up, phoxi_to_world.tf) on every real frame."""
+    from cellsight.cells.disassembly.gaps import GapConfig, gap_cloud, support_plane
+
+    f = _frame(i, sub)
+    _, _, sample = gap_cloud(f, None)
+    normal, d = support_plane(sample, GapConfig())
+    up = f.T_world_camera[:3, :3].T @ np.array([0.0, 0.0, 1.0])
+    assert np.degrees(np.arccos(min(1.0, abs(float(normal @ up))))) < 2.0
+    world = transform_points(f.T_world_camera, f.xyz()[f.valid_depth()])
+    on = np.abs(f.xyz()[f.valid_depth()] @ normal + d) < 0.003
+    assert abs(np.median(world[on, 2])) < 0.02  # at the bin floor's level, not a box top's

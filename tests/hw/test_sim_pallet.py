@@ -43,7 +43,10 @@ def test_summary_fields(emptied):
     assert s["success_rate"] == 1.0 and s["picks"] == len(run.records) and s["failures"] == 0
     assert s["halted"] is False and s["double_picks"] == 0 and s["missed"] == 0
     assert set(s["grasp_err_mm"]) >= {"mean", "max", "std"} and s["grasp_err_mm"]["max"] < 8
-    assert 5 < s["cycle_s"]["per_part"] < 30 and s["cycle_s"]["manual_s_per_part_assumed"] > 0
+    cy = s["cycle_s"]
+    assert 5 < cy["per_part"] < 30 and cy["manual_s_per_part"] == 41.25  # Table 5: 110 min / 160 (700 mm)
+    assert cy["paper_robot_s_per_part"] == 30.0 and cy["paper_manual_minutes_per_160"] == 110.0
+    assert cy["minutes_per_160"] == round(cy["per_part"] * 160 / 60, 1)
 
 
 def test_wrong_handeye_halts_after_five_failures_at_the_same_place():

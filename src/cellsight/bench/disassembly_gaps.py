@@ -69,8 +69,9 @@ def summarise(rows: list[dict[str, Any]]) -> dict[str, Any]:
     tp, fp, fn = (sum(r[k] for r in rows) for k in ("tp", "fp", "fn"))
     errs = [e for r in rows for e in r["vol_err"]]
     return {"gt_gaps": tp + fn, "found": tp, "false_positives": fp,
-            "precision": round(tp / (tp + fp), 4) if tp + fp else 1.0,
-            "recall": round(tp / (tp + fn), 4) if tp + fn else 1.0,
+            # No vacuous figures: nothing found gives no precision, nothing to find no recall (null, printed n/a).
+            "precision": round(tp / (tp + fp), 4) if tp + fp else None,
+            "recall": round(tp / (tp + fn), 4) if tp + fn else None,
             "volume_error_mean": round(float(np.mean(errs)), 4) if errs else None,
             "volume_error_median": round(float(np.median(errs)), 4) if errs else None,
             "ms_median": round(float(np.median([r["ms"] for r in rows])), 1) if rows else None}

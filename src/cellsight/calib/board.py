@@ -24,8 +24,13 @@ import numpy as np
 import yaml
 
 from cellsight.core.camera import CameraIntrinsics
-from cellsight.core.errors import ConfigError, InputError, NoDataError
+from cellsight.core.errors import ConfigError, InputError, NoDataError, read_float, read_int
 from cellsight.core.transforms import make_transform
+
+#: Squares along a board side: printed ChArUco boards have 5-15; 100 bounds the generated image and the detector.
+MAX_SQUARES = 100
+#: Square size (m): a board is held by a robot or lies in its cell, between a stamp and a table.
+SQUARE_RANGE_M = (1e-3, 1.0)
 
 
 @dataclass(frozen=True)
@@ -37,26 +42,49 @@ class CharucoSpec:
     dictionary: str = "DICT_5X5_100"
 
     def __post_init__(self) -> None:
-        if self.squares_x < 2 or self.squares_y < 2:
-            raise ConfigError("board: squares_x and squares_y must be >= 2")
+        for f in ("squares_x", "squares_y"):
+            read_int(getattr(self, f), f, "board", 2, MAX_SQUARES)
+        read_float(self.square_length_m, "square_length_m", "board", *SQUARE_RANGE_M, unit=" m")
+        read_float(self.marker_length_m, "marker_length_m", "board", 0.0, unit=" m")
         if not 0 < self.marker_length_m < self.square_length_m:
             raise ConfigError("board: need 0 < marker_length_m < square_length_m")
-        if not hasattr(cv2.aruco, self.dictionary):
+        if not (isinstance(self.dictionary, str) and self.dictionary.startswith("DICT_")
+                and isinstance(getattr(cv2.aruco, self.dictionary, None), int)):
             raise ConfigError(f"board: unknown ArUco dictionary {self.dictionary!r}")
+        markers = self.squares_x * self.squares_y // 2
+        size = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, self.dictionary)).bytesList.shape[0]
+        if markers > size:
+            raise ConfigError(f"board: a {self.squares_x}x{self.squares_y} board needs {markers} markers but "
+                              f"{self.dictionary} has {size}")
 
     @classmethod
     def from_yaml(cls, path: str | os.PathLike[str]) -> CharucoSpec:
         p = Path(path)
         if not p.is_file():
             raise InputError(f"{p}: no such board file")
+        if p.stat().st_size > 1 << 20:
+            raise ConfigError(f"{p}: {p.stat().st_size} bytes is too large for a board.yaml")
         try:
-            d = yaml.safe_load(p.read_text()) or {}
-            return cls(int(d["squares_x"]), int(d["squares_y"]), float(d["square_length_m"]),
-                       float(d["marker_length_m"]), str(d.get("dictionary", "DICT_5X5_100")))
-        except KeyError as e:
-            raise ConfigError(f"{p}: missing field {e.args[0]!r}") from None
-        except (TypeError, ValueError, yaml.YAMLError) as e:
+            d = yaml.safe_load(p.read_bytes().decode("utf-8-sig")) or {}
+        except UnicodeDecodeError:
+            raise ConfigError(f"{p}: not a text file (board.yaml must be UTF-8 YAML)") from None
+        except (yaml.YAMLError, RecursionError) as e:
             raise ConfigError(f"{p}: invalid board ({e.__class__.__name__})") from None
+        if not isinstance(d, dict):
+            raise ConfigError(f"{p}: expected a mapping of board fields")
+        missing = [k for k in ("squares_x", "squares_y", "square_length_m", "marker_length_m") if k not in d]
+        if missing:
+            raise ConfigError(f"{p}: missing field(s) {', '.join(missing)}")
+        src = str(p)
+        fields = (read_int(d["squares_x"], "squares_x", src, 2, MAX_SQUARES),
+                  read_int(d["squares_y"], "squares_y", src, 2, MAX_SQUARES),
+                  read_float(d["square_length_m"], "square_length_m", src, *SQUARE_RANGE_M, unit=" m"),
+                  read_float(d["marker_length_m"], "marker_length_m", src, 0.0, unit=" m"))
+        dictionary = d.get("dictionary", "DICT_5X5_100")
+        try:
+            return cls(*fields, dictionary)  # type: ignore[arg-type]
+        except ConfigError as e:
+            raise ConfigError(f"{p}: {str(e).removeprefix('board: ')}") from None
 
     def to_yaml(self, path: str | os.PathLike[str]) -> Path:
         p = Path(path)

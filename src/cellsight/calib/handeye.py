@@ -22,7 +22,7 @@ import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from cellsight.core.errors import InputError, UsageError
+from cellsight.core.errors import ConfigError, InputError, UsageError, read_floats
 from cellsight.core.transforms import check_transform, from_xyz_quat, invert, make_transform, to_xyz_quat
 
 HAND_EYE = {
@@ -31,6 +31,14 @@ HAND_EYE = {
 }
 ROBOT_WORLD = {"shah": cv2.CALIB_ROBOT_WORLD_HAND_EYE_SHAH, "li": cv2.CALIB_ROBOT_WORLD_HAND_EYE_LI}
 MODES = ("eye_in_hand", "eye_to_hand")
+#: AX = XB needs motions between poses that rotate: a motion of less than this (degrees) carries no usable rotation
+#: axis (board-pose noise is ~0.1-0.5 deg), and pure translations leave the hand-eye rotation undetermined.
+MIN_ROTATION_DEG = 2.0
+#: ... about at least two axes this far apart (degrees): with every rotation about one axis, the translation of X
+#: along that axis is undetermined (Tsai & Lenz 1989), however many poses there are.
+MIN_AXIS_ANGLE_DEG = 5.0
+#: Robot and board translations are metres in a cell a few metres across; beyond this they are garbage or mm.
+MAX_TRANSLATION_M = 100.0
 
 
 @dataclass
@@ -111,8 +119,12 @@ def consistency(mode: str, X: np.ndarray, T_base_gripper: list[np.ndarray], T_ca
 
 
 def calibrate_handeye(T_base_gripper: list[np.ndarray], T_cam_board: list[np.ndarray], mode: str = "eye_in_hand",
-                      method: str = "all") -> HandEyeResult:
-    """Solve AX = XB with one method or ``all`` (the most consistent wins; NaN or failing methods are reported)."""
+                      method: str = "all", names: tuple[str, str] = ("robot poses", "board poses")) -> HandEyeResult:
+    """Solve AX = XB with one method or ``all`` (the most consistent wins; NaN or failing methods are reported).
+
+    Poses must be rigid, in metres, and rotate about two or more axes (``check_motion``); ``names`` say where the
+    robot and board poses came from, for the error messages.
+    """
     if mode not in MODES:
         raise UsageError(f"unknown mode {mode!r}; choose eye_in_hand or eye_to_hand")
     known = list(HAND_EYE) + (list(ROBOT_WORLD) if mode == "eye_in_hand" else [])
@@ -124,7 +136,14 @@ def calibrate_handeye(T_base_gripper: list[np.ndarray], T_cam_board: list[np.nda
         raise InputError(f"hand-eye calibration needs at least 3 poses (use 10-20), got {len(T_base_gripper)}")
     A = [check_transform(T, f"robot pose {i}") for i, T in enumerate(T_base_gripper)]
     B = [check_transform(T, f"board pose {i}") for i, T in enumerate(T_cam_board)]
+    for what, Ts in zip(names, (A, B)):
+        far = [i for i, T in enumerate(Ts) if np.abs(T[:3, 3]).max() > MAX_TRANSLATION_M]
+        if far:
+            raise InputError(f"{what}: pose {far[0]} is {np.abs(Ts[far[0]][:3, 3]).max():.3g} m from the origin, "
+                             f"beyond {MAX_TRANSLATION_M:g} m: translations must be metres")
     robot = A if mode == "eye_in_hand" else [invert(T) for T in A]
+    check_motion(robot, names[0])
+    check_motion(B, names[1])
     Rr, tr = _split(robot)
     Rb, tb = _split(B)
     results: dict[str, MethodResult] = {}
@@ -147,7 +166,8 @@ def calibrate_handeye(T_base_gripper: list[np.ndarray], T_cam_board: list[np.nda
             rot, trans = consistency(mode, X, A, B)
             results[name] = MethodResult(name, X, rot, trans)
         except cv2.error as e:
-            results[name] = MethodResult(name, None, status=f"failed: {str(e).splitlines()[-1][:80]}")
+            why = (getattr(e, "err", None) or str(e).strip().splitlines()[-1]).strip()
+            results[name] = MethodResult(name, None, status=f"failed: {why[:80]}")
     ok = {k: v for k, v in results.items() if v.T is not None}
     if not ok:
         raise InputError("every hand-eye method failed: " + "; ".join(f"{k}: {v.status}" for k, v in results.items()))
@@ -158,6 +178,29 @@ def calibrate_handeye(T_base_gripper: list[np.ndarray], T_cam_board: list[np.nda
     return HandEyeResult(mode, best.method, best.T, results)
 
 
+def check_motion(Ts: list[np.ndarray], what: str = "poses") -> None:
+    """InputError unless the rotations between the poses ``Ts`` are large enough (MIN_ROTATION_DEG) about at least
+    two axes MIN_AXIS_ANGLE_DEG apart: otherwise AX = XB has no unique solution and any "result" is arbitrary.
+
+    Motions are taken relative to the first pose (so every axis is in its frame); if all of those are about one
+    axis, so is every motion between two other poses.
+    """
+    R0 = Rotation.from_matrix(Ts[0][:3, :3])
+    rv = (R0.inv() * Rotation.from_matrix(np.array([T[:3, :3] for T in Ts[1:]]))).as_rotvec()
+    ang = np.degrees(np.linalg.norm(rv, axis=1))
+    if ang.max(initial=0.0) < MIN_ROTATION_DEG:
+        raise InputError(f"hand-eye poses are degenerate: the {what} do not rotate (largest rotation "
+                         f"{ang.max(initial=0.0):.2f} deg from the first pose); AX = XB needs rotations of at least "
+                         f"{MIN_ROTATION_DEG:g} deg about two or more different axes")
+    axes = rv[ang >= MIN_ROTATION_DEG] / np.radians(ang[ang >= MIN_ROTATION_DEG])[:, None]
+    cos = np.abs(axes @ axes.T).min()  # the two axes furthest apart (an axis and its negative are the same axis)
+    spread = float(np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))))
+    if spread < MIN_AXIS_ANGLE_DEG:
+        raise InputError(f"hand-eye poses are degenerate: the {what} all rotate about the same axis (within "
+                         f"{spread:.2f} deg), which leaves the translation along it undetermined; rotate about at "
+                         f"least two axes more than {MIN_AXIS_ANGLE_DEG:g} deg apart")
+
+
 def load_poses(path: str | os.PathLike[str]) -> list[np.ndarray]:
     """Robot poses T_base_gripper: JSON list of 4x4 matrices or of {"xyz": [..], "quat_xyzw": [..]} (metres), or CSV
     with columns x,y,z,qx,qy,qz,qw."""
@@ -165,18 +208,10 @@ def load_poses(path: str | os.PathLike[str]) -> list[np.ndarray]:
     if not p.is_file():
         raise InputError(f"{p}: no such poses file")
     if p.suffix.lower() == ".csv":
-        import csv
-
-        with p.open(newline="") as f:
-            rows = list(csv.DictReader(f))
-        try:
-            return [from_xyz_quat([float(r[k]) for k in "xyz"], [float(r[k]) for k in ("qx", "qy", "qz", "qw")])
-                    for r in rows]
-        except (KeyError, ValueError, TypeError) as e:
-            raise InputError(f"{p}: expected columns x,y,z,qx,qy,qz,qw with numbers ({e})") from None
+        return _load_poses_csv(p)
     try:
-        data = json.loads(p.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as e:
+        data = json.loads(p.read_text(encoding="utf-8-sig"))
+    except (json.JSONDecodeError, UnicodeDecodeError, RecursionError) as e:
         raise InputError(f"{p}: invalid JSON ({e.__class__.__name__})") from None
     if isinstance(data, dict):
         data = data.get("poses", data.get("T_base_gripper"))
@@ -185,7 +220,50 @@ def load_poses(path: str | os.PathLike[str]) -> list[np.ndarray]:
     out = []
     for i, d in enumerate(data):
         if isinstance(d, dict):
-            out.append(from_xyz_quat(d["xyz"], d["quat_xyzw"]))
+            missing = [k for k in ("xyz", "quat_xyzw") if k not in d]
+            if missing:
+                raise InputError(f"{p}: pose {i} has no {' or '.join(missing)} (expected xyz and quat_xyzw, "
+                                 "or a 4x4 matrix)")
+            try:
+                xyz = read_floats(d["xyz"], "xyz", f"{p}: pose {i}", 3)
+                q = read_floats(d["quat_xyzw"], "quat_xyzw", f"{p}: pose {i}", 4)
+            except ConfigError as e:
+                raise InputError(str(e)) from None
+            try:
+                out.append(from_xyz_quat(xyz, q))
+            except InputError as e:
+                raise InputError(f"{p}: pose {i}: {e}") from None
         else:
             out.append(check_transform(d, f"{p}: pose {i}"))
+    return out
+
+
+def _load_poses_csv(p: Path) -> list[np.ndarray]:
+    import csv
+
+    cols = ("x", "y", "z", "qx", "qy", "qz", "qw")
+    try:
+        with p.open(newline="", encoding="utf-8-sig") as f:
+            reader = csv.DictReader(f)
+            missing = [c for c in cols if c not in [h.strip() for h in reader.fieldnames or []]]
+            if missing:
+                raise InputError(f"{p}: missing column(s) {', '.join(missing)} (header must be {','.join(cols)})")
+            out = []
+            for r in reader:
+                r = {(k or "").strip(): v for k, v in r.items()}
+                where = f"{p}: line {reader.line_num}"
+                try:
+                    v = [float(r[c]) for c in cols]
+                except (TypeError, ValueError):
+                    raise InputError(f"{where}: expected numbers under {','.join(cols)}") from None
+                try:
+                    out.append(from_xyz_quat(v[:3], v[3:]))
+                except InputError as e:
+                    raise InputError(f"{where}: {e}") from None
+    except UnicodeDecodeError:
+        raise InputError(f"{p}: not a text CSV file") from None
+    except csv.Error as e:
+        raise InputError(f"{p}: not a readable CSV file ({e})") from None
+    for i, T in enumerate(out):
+        check_transform(T, f"{p}: pose {i}")
     return out

@@ -27,7 +27,7 @@ def register_bench(bench_app: typer.Typer) -> None:
         val_fraction: float = typer.Option(0.1, "--val-fraction", min=0.0, max=0.95),
         imgsz: int = typer.Option(384, "--imgsz", min=32, help="Input size (MaskNet lite's long side)."),
         batch: int = typer.Option(16, "--batch", min=1),
-        seed: int = typer.Option(0, "--seed"),
+        seed: int = typer.Option(0, "--seed", min=0),
         threads: int = typer.Option(0, "--threads", min=0, help="Torch threads (0: OMP_NUM_THREADS, else all cores)."),
         preset: str = typer.Option("pallet", "--preset", help="Class set of the export (pallet or hdd-parts)."),
     ) -> None:

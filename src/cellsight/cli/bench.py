@@ -115,7 +115,7 @@ def tuberack_types(
     out: Path = typer.Option(Path("bench_out/tuberack-types"), "--out", help="Folder for summary.json."),
     quick: bool = typer.Option(False, "--quick", help="1 repetition per cell instead of 2."),
     reps: int = typer.Option(2, "--reps", min=1),
-    seed: int = typer.Option(None, "--seed", help="Scene seed of the racks (default 930000, the recorded "
+    seed: int = typer.Option(None, "--seed", min=0, help="Scene seed of the racks (default 930000, the recorded "
                              "benchmark; another seed draws other racks, lamps and cameras)."),
 ) -> None:
     """Table III: matching and new-type accuracy with 2/3/4 known types x 10/20/30 tubes, look-alikes included."""

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import typer
 
-from cellsight.cli.common import say, write_json
+from cellsight.cli.common import check_outputs, say, write_json, write_png
 
 app = typer.Typer(help="Camera-to-robot calibration.", no_args_is_help=True)
 
@@ -17,20 +17,23 @@ def points(
     out: Path = typer.Option(..., "--out", help="T.json to write (a residual report PNG is written beside it)."),
     method: str = typer.Option("kabsch", "--method", help="kabsch | umeyama | pinv (the paper's baseline)"),
     ransac: bool = typer.Option(False, "--ransac", help="Reject outlier pairs first (RANSAC)."),
-    threshold_mm: float = typer.Option(3.0, "--threshold-mm", min=0.01, help="RANSAC inlier distance."),
+    threshold_mm: float = typer.Option(3.0, "--threshold-mm", min=0.01, max=1000.0, help="RANSAC inlier distance."),
 ) -> None:
     """Fit T_robot_camera to point pairs; report residuals and leave-one-out error."""
-    import cv2
-
     from cellsight.calib.points import calibrate_points, read_pairs_csv
     from cellsight.calib.report import residual_plot
+    from cellsight.core.errors import InputError
 
+    png = out.with_suffix(".png")
+    check_outputs({"result JSON": out, "residual plot": png}, [pairs])
     cam, rob = read_pairs_csv(pairs)
-    fit = calibrate_points(cam, rob, method, ransac, threshold_mm)
+    try:
+        fit = calibrate_points(cam, rob, method, ransac, threshold_mm)
+    except InputError as e:  # the library speaks of arrays; name the file they came from
+        raise type(e)(f"{pairs}: {e}") from None
     data = fit.to_json()
     write_json(data, out)
-    png = out.with_suffix(".png")
-    cv2.imwrite(str(png), residual_plot(fit.residuals_mm, f"{method}{' + RANSAC' if ransac else ''}", fit.inliers))
+    write_png(png, residual_plot(fit.residuals_mm, f"{method}{' + RANSAC' if ransac else ''}", fit.inliers))
     loo = data.get("leave_one_out_mm", {})
     say(f"{method}{' + RANSAC' if ransac else ''}: {data['n_pairs']} pairs ({sum(data['inliers'])} inliers), "
         f"residual mean {data['mean_mm']:.3f} mm, max {data['max_mm']:.3f} mm"
@@ -51,7 +54,6 @@ def handeye(
     method: str = typer.Option("all", "--method", help="all | tsai | park | horaud | andreff | daniilidis | shah | li"),
 ) -> None:
     """AX = XB hand-eye calibration from robot poses and ChArUco detections."""
-    import cv2
     import numpy as np
 
     from cellsight.calib.board import CharucoSpec, detect_board_pose
@@ -60,6 +62,8 @@ def handeye(
     from cellsight.core.errors import InputError, NoDataError
     from cellsight.core.frame import load_frame
 
+    png, yaml_path = out.with_suffix(".png"), out.with_name(out.stem + "_easy_handeye.yaml")
+    check_outputs({"result JSON": out, "residual plot": png, "easy_handeye YAML": yaml_path}, [poses, board])
     spec = CharucoSpec.from_yaml(board)
     robot = load_poses(poses)
     if not frames.is_dir():
@@ -77,15 +81,17 @@ def handeye(
             A.append(T)
         except NoDataError:
             skipped.append(d.name)
-    res = calibrate_handeye(A, B, mode, method)
+    res = calibrate_handeye(A, B, mode, method, names=(f"robot poses of {poses}", f"board poses seen in {frames}"))
     data = res.to_json()
     data["poses_used"], data["poses_skipped"] = len(A), skipped
     per_view = view_residuals_mm(mode, res.T, A, B)
     data["view_residuals_mm"] = np.round(per_view, 4).tolist()
     write_json(data, out)
-    cv2.imwrite(str(out.with_suffix(".png")), residual_plot(per_view, f"{mode} {res.method}: board-pose spread"))
-    yaml_path = out.with_name(out.stem + "_easy_handeye.yaml")
-    yaml_path.write_text(res.easy_handeye_yaml())
+    write_png(png, residual_plot(per_view, f"{mode} {res.method}: board-pose spread"))
+    try:
+        yaml_path.write_text(res.easy_handeye_yaml())
+    except OSError as e:
+        raise InputError(f"{yaml_path}: cannot write ({e.strerror})") from None
     say(f"{mode}: {len(A)} poses used" + (f", board not found in {', '.join(skipped)}" if skipped else ""))
     for name, r in res.methods.items():
         mark = "*" if name == res.method else " "

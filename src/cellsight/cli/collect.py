@@ -27,7 +27,7 @@ def rearrange(
     camera: str = typer.Option("sim", "--camera", help="sim | realsense"),
     arm: str = typer.Option("sim", "--arm", help="sim | xarm"),
     rack: Path | None = typer.Option(None, "--rack", help="rack.yaml (default: the standard 5x10)."),
-    seed: int = typer.Option(0, "--seed", help="Seeds the moves (and, in simulation, the cell)."),
+    seed: int = typer.Option(0, "--seed", min=0, help="Seeds the moves (and, in simulation, the cell)."),
     cell: Path | None = typer.Option(None, "--cell", help="cell.yaml for hardware (IP, poses, hand-eye)."),
     sim_setting: str = typer.Option("train", "--sim-setting", help="Simulated look: train | shifted."),
     depth_only: bool = typer.Option(False, "--depth-only", help="Simulation: render depth only (faster)."),
@@ -74,7 +74,7 @@ def random_state_cmd(
     out: Path = typer.Option(..., "--out", help="state.json to write."),
     tubes: int = typer.Option(20, "--tubes", min=0),
     rack: Path | None = typer.Option(None, "--rack", help="rack.yaml (default: the standard 5x10)."),
-    seed: int = typer.Option(0, "--seed"),
+    seed: int = typer.Option(0, "--seed", min=0),
     types: str | None = typer.Option(None, "--types", help="Comma-separated tube type names to draw from."),
 ) -> None:
     """Write a random initial state (for simulation, or as a layout to set up by hand)."""
@@ -97,7 +97,7 @@ def record(
     preset: str = typer.Option("High Accuracy", "--preset", help="RealSense visual preset name."),
     rack: Path | None = typer.Option(None, "--rack", help="Simulation: rack.yaml."),
     initial: Path | None = typer.Option(None, "--initial", help="Simulation: state.json (default: random)."),
-    seed: int = typer.Option(0, "--seed", help="Simulation: seed of the cell."),
+    seed: int = typer.Option(0, "--seed", min=0, help="Simulation: seed of the cell."),
     sim_setting: str = typer.Option("train", "--sim-setting", help="Simulation: train | shifted."),
 ) -> None:
     """Record frame folders from a camera; every analysis command reads them as it reads simulated ones."""

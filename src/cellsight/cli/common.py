@@ -11,7 +11,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
 from cellsight.cli import state
-from cellsight.core.errors import InputError
+from cellsight.core.errors import InputError, UsageError
 
 T = TypeVar("T")
 console = Console(highlight=False, soft_wrap=True)
@@ -33,6 +33,39 @@ def write_json(data: Any, path: str | Path | None) -> None:
         p.write_text(json.dumps(data, indent=1) + "\n")
     except OSError as e:
         raise InputError(f"{p}: cannot write ({e.strerror})") from None
+
+
+def check_outputs(outputs: dict[str, Path | None], inputs: Iterable[Path | None] = ()) -> None:
+    """UsageError when two outputs of one command are the same file, or an output is one of its inputs: the second
+    write would replace the first's content (``--out T.png`` beside a residual plot T.png), or the input itself.
+    ``outputs`` maps what is written (for the message) to where."""
+    def key(p: Path) -> Path:
+        return p.expanduser().resolve()
+
+    seen: dict[Path, str] = {}
+    ins = {key(p): p for p in inputs if p is not None}
+    for what, path in outputs.items():
+        if path is None:
+            continue
+        k = key(path)
+        if k in ins:
+            raise UsageError(f"{path}: the {what} would overwrite the input {ins[k]}; choose another output path")
+        if k in seen:
+            raise UsageError(f"{path}: both the {seen[k]} and the {what} would be written there; "
+                             "choose another output path")
+        seen[k] = what
+
+
+def write_png(path: Path, img: Any) -> None:
+    """Write an image (BGR, as OpenCV draws it); InputError when it cannot be written."""
+    import cv2
+
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise InputError(f"{path}: cannot write ({e.strerror})") from None
+    if not cv2.imwrite(str(path), img):
+        raise InputError(f"{path}: could not write PNG")
 
 
 def progress(items: Iterable[T], total: int, description: str) -> Iterator[T]:

@@ -32,22 +32,36 @@ def plan(
     overlay: Path | None = typer.Option(None, "--overlay", help="Write a PNG of masks, grasps and pick order."),
     part_length_mm: float | None = typer.Option(None, "--part-length-mm", min=1.0,
                                                 help="Known camshaft length: completes shafts with a hidden end."),
-    diameter_mm: float = typer.Option(44.0, "--diameter-mm", min=1.0, help="Nominal section diameter."),
+    diameter_mm: float | None = typer.Option(None, "--diameter-mm", min=1.0,
+                                             help="Nominal section diameter [default: the product's, else 44]."),
     segmenter: str = typer.Option("depth", "--segmenter",
                                   help="Segmentation backend: depth | masknet | masknet:MODEL_DIR."),
+    product: str | None = typer.Option(None, "--product",
+                                       help="product.yaml, or a shipped product: camshaft_short | camshaft_medium | "
+                                            "camshaft_long | camshaft_any [default: camshaft_any]. Candidates "
+                                            "that are not the product are never planned."),
 ) -> None:
-    """Instances, grasp points (camera and robot frame) and the pick order of one frame."""
+    """Instances, grasp points (camera and robot frame) and the pick order of one frame.
+
+    Every candidate is checked in 3-D against the product (cylinder fit: radius, length, straightness, tilt); a
+    frame without the product in view gives status no_parts and an empty pick order (exit 0)."""
     import cv2
 
     from cellsight.cells.depalletize import GraspConfig, PlanConfig, load_handeye, plan_frame
+    from cellsight.cells.depalletize.product import load_product
     from cellsight.core.errors import InputError
     from cellsight.core.frame import load_frame
 
+    prod = load_product(product)
     T = load_handeye(handeye) if handeye is not None else None
     frame = load_frame(frame_dir)
+    if diameter_mm is None:
+        diameter_mm = 2000 * prod.nominal_radius_m if product is not None else 44.0
+    if part_length_mm is None and product is not None and prod.length_mm[0] == prod.length_mm[1]:
+        part_length_mm = prod.length_mm[0]  # one product length: shafts with a hidden end are completed
     gcfg = GraspConfig(radius_m=diameter_mm / 2000,
                        part_length_m=None if part_length_mm is None else part_length_mm / 1000)
-    res = plan_frame(frame, PlanConfig(segmenter=segmenter, grasp=gcfg), T)
+    res = plan_frame(frame, PlanConfig(segmenter=segmenter, grasp=gcfg, product=prod), T)
     data = res.to_json()
     data["frame"] = str(frame_dir)
     write_json(data, out)
@@ -58,6 +72,10 @@ def plan(
         if not cv2.imwrite(str(overlay), draw_plan(frame, res)):
             raise InputError(f"{overlay}: could not write PNG")
     n, k = len(res.ids), len(res.pick_order)
+    if res.status == "no_parts":
+        say(f"no_parts: none of {n} candidate(s) is a {prod.name} ({res.timing_ms['total']:.0f} ms); wrote {out}")
+        return
+    n = sum(res.verified)
     say(f"{n} camshafts, {k} pickable ({res.timing_ms['total']:.0f} ms: segment {res.timing_ms['segment']:.0f}, "
         f"grasp {res.timing_ms['grasp']:.0f}); wrote {out}")
     for rank, iid in enumerate(res.pick_order[:5], 1):
@@ -71,7 +89,7 @@ def run(
     out: Path = typer.Option(..., "--out", help="Folder for picks.jsonl and summary.json."),
     sim: bool = typer.Option(False, "--sim", help="Run the loop in the simulator (the only backend so far)."),
     pallets: int = typer.Option(1, "--pallets", min=1),
-    seed: int = typer.Option(0, "--seed"),
+    seed: int = typer.Option(0, "--seed", min=0),
     length: str = typer.Option("medium", "--length", help="short | medium | long | all (cycled per pallet)."),
     layers: str = typer.Option("8:12", "--layers", help="Layers on the pallet, N or MIN:MAX."),
     top: str = typer.Option("1:16", "--top", help="Shafts left on the top layer, N or MIN:MAX."),
@@ -118,8 +136,9 @@ def run(
         f"{e['mean']} mm, max {e['max']} mm; {s['missed']} left, {s['double_picks']} double picks")
     if "cycle_s" in s:
         cy = s["cycle_s"]
-        say(f"  cycle {cy['per_part']:.1f} s/part ({cy['parts_per_hour']:.0f}/h) vs manual "
-            f"{cy['manual_s_per_part_assumed']:.0f} s/part (assumed)")
+        say(f"  cycle {cy['per_part']:.1f} s/part ({cy['parts_per_hour']:.0f}/h; {cy['minutes_per_160']:.0f} min per "
+            f"160, simulated) vs the paper's real cell (Table 5): manual {cy['paper_manual_minutes_per_160']:.0f} min,"
+            f" robot {cy['paper_robot_minutes_per_160']:.0f} min per 160")
     for m in s["messages"]:
         say(f"  {'HALTED ' if m.startswith('halted') or 'operator' in m else ''}{m}")
     say(f"  wrote {out / 'picks.jsonl'} and {out / 'summary.json'}")
@@ -131,7 +150,7 @@ def register_sim(sim_app: typer.Typer) -> None:
     @sim_app.command("pallet")
     def pallet(
         n: int = typer.Option(1, "--n", min=1, help="Number of pallets."),
-        seed: int = typer.Option(0, "--seed", help="Run seed; pallet i is seeded from (seed, i)."),
+        seed: int = typer.Option(0, "--seed", min=0, help="Run seed; pallet i is seeded from (seed, i)."),
         out: Path = typer.Option(..., "--out", help="Output folder; pallet i goes to OUT/pallet_{i:05d}/."),
         length: str = typer.Option("medium", "--length", help="short | medium | long | all (cycled)."),
         layers: str = typer.Option("8:12", "--layers", help="Layers, N or MIN:MAX."),

@@ -59,7 +59,10 @@ def gaps(
         res = detect_gaps(frame, config=cfg)
     T = frame.T_world_camera if frame is not None else None
     doc = {"status": "ok", "gaps": res.gaps.to_json(T),
-           "surface_height_m": round(res.surface_height_m, 6), "timing_ms": res.timing_ms}
+           "surface_height_m": round(res.surface_height_m, 6),
+           "support_plane": {"normal_camera": [round(float(x), 6) for x in res.plane_normal],
+                             "offset_m": round(float(res.plane_d), 6)},
+           "timing_ms": res.timing_ms}
     write_json(doc, out)
     if overlay or overlay_path is not None:
         if frame is None:
@@ -162,7 +165,7 @@ def register_sim(sim_app: typer.Typer) -> None:
     @sim_app.command("hdd")
     def sim_hdd(
         n: int = typer.Option(1, "--n", min=1, help="Scenes."),
-        seed: int = typer.Option(0, "--seed"),
+        seed: int = typer.Option(0, "--seed", min=0),
         out: Path = typer.Option(..., "--out", help="Output folder: scene_NNNNN/{top,rgbd}/, gt.json, gaps.png."),
         start: int = typer.Option(0, "--start", min=0, help="First scene index (split runs across machines)."),
         stages: str = typer.Option(None, "--stages", help="Comma list of stages (default: all)."),
@@ -258,7 +261,7 @@ def _register_bench_gaps(bench_app: typer.Typer) -> None:
         out: Path = typer.Option(Path("bench_out/disassembly-gaps"), "--out", help="Folder for summary.json."),
         quick: bool = typer.Option(False, "--quick", help="8 drives instead of --n."),
         n: int = typer.Option(36, "--n", min=1, help="Simulated drives."),
-        seed: int = typer.Option(2026, "--seed", help="Scene seed (defaults were set on seed 0 only)."),
+        seed: int = typer.Option(2026, "--seed", min=0, help="Scene seed (defaults were set on seed 0 only)."),
         realdata: Path = typer.Option(Path("../shared/realdata/bin_clutter_phoxi_gqcnn"), "--realdata",
                                       help="PhoXi bin frames to report on (skipped when absent)."),
     ) -> None:
@@ -279,8 +282,9 @@ def _print_gaps(s: dict[str, Any]) -> None:
         for view in ("all", "45deg", "top_down"):
             e = entry[view]
             ve = "-" if e["volume_error_mean"] is None else f"{e['volume_error_mean']:.3f}"
+            pr, rc = (f"{e[k]:6.3f}" if e[k] is not None else "   n/a" for k in ("precision", "recall"))
             say(f"{name:38s} {view:9s} {e['gt_gaps']:4d} {e['found']:5d} {e['false_positives']:4d} "
-                f"{e['precision']:6.3f} {e['recall']:6.3f} {ve:>7s} {e['ms_median'] or 0:6.0f}")
+                f"{pr} {rc} {ve:>7s} {e['ms_median'] or 0:6.0f}")
     say("paper: 18 of 21 found, precision 0.833 (DBSCAN) / 0.727 (HDBSCAN), mean volume error 0.243")
     for view, e in s["pixel_map"].items():
         if e:

@@ -17,7 +17,7 @@ _OUT = typer.Option(..., "--out", help="Output folder (images/, annotations/ or 
 _PRESET = typer.Option("pallet", "--preset", help="Class set: pallet (camshaft) or hdd-parts (12 part classes).")
 _MIN_PIXELS = typer.Option(50, "--min-pixels", min=1, help="Drop instances with fewer visible pixels.")
 _VAL = typer.Option(0.2, "--val-fraction", min=0.0, max=0.95, help="Share of scenes (parent folders) held out.")
-_SEED = typer.Option(0, "--seed", help="Seed of the train/val split.")
+_SEED = typer.Option(0, "--seed", min=0, help="Seed of the train/val split.")
 _LINK = typer.Option(False, "--link", help="Symlink the images instead of copying them.")
 _OVERWRITE = typer.Option(False, "--overwrite", help="Replace a previous export in --out.")
 

@@ -8,7 +8,7 @@ from pathlib import Path
 import typer
 from rich.markup import escape
 
-from cellsight.cli.common import say, write_json
+from cellsight.cli.common import check_outputs, say, write_json
 from cellsight.core.frame import load_frame
 from cellsight.core.stats import frame_summary
 
@@ -21,6 +21,8 @@ def register(app: typer.Typer) -> None:
         out: Path | None = typer.Option(None, "--out", help="Also write the summary to this JSON file."),
     ) -> None:
         """Intrinsics, image sizes and depth statistics of a frame."""
+        frame_files = [frame_dir / n for n in ("camera.json", "rgb.png", "depth.png", "meta.json")]
+        check_outputs({"summary JSON": out}, [frame_dir, *(frame_files if frame_dir.is_dir() else [])])
         s = frame_summary(load_frame(frame_dir))
         s["path"] = str(frame_dir)
         write_json(s, out)

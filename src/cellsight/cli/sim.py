@@ -36,7 +36,7 @@ def _one_scan(args: tuple) -> str:
 @app.command("tuberack")
 def tuberack(
     n: int = typer.Option(1, "--n", min=1, help="Number of scenes."),
-    seed: int = typer.Option(0, "--seed", help="Run seed; scene i is seeded from (seed, i)."),
+    seed: int = typer.Option(0, "--seed", min=0, help="Run seed; scene i is seeded from (seed, i)."),
     out: Path = typer.Option(..., "--out", help="Output folder; scene i goes to OUT/scene_{i:05d}/."),
     tubes: str = typer.Option("10:50", "--tubes", help="Tubes per rack, N or MIN:MAX."),
     types: str = typer.Option("1:4", "--types", help="Tube types per rack, N or MIN:MAX."),
@@ -74,7 +74,7 @@ def tuberack(
 def handeye(
     n: int = typer.Option(15, "--n", min=3, help="Robot poses."),
     mode: str = typer.Option("eye_in_hand", "--mode", help="eye_in_hand | eye_to_hand"),
-    seed: int = typer.Option(0, "--seed"),
+    seed: int = typer.Option(0, "--seed", min=0),
     out: Path = typer.Option(..., "--out", help="Output: frames/NNN/, poses.json, board.yaml, gt.json."),
 ) -> None:
     """A simulated hand-eye calibration run with a ChArUco board."""

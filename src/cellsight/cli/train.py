@@ -44,7 +44,7 @@ def occupancy(
                                       "--design frame)."),
     val: int = typer.Option(240, "--val", min=10, help="Validation scans."),
     epochs: int | None = typer.Option(None, "--epochs", min=1, help="Epochs (default 6; 14 for --design frame)."),
-    seed: int = typer.Option(0, "--seed"),
+    seed: int = typer.Option(0, "--seed", min=0),
     finetune: list[Path] | None = typer.Option(None, "--finetune", help="Continue training the shipped slot model "
                                                "on recorded frames (DATASET_DIR of `cellsight collect`; repeatable)."),
     holdout: float = typer.Option(0.2, "--holdout", min=0.01, max=0.9, help="--finetune: held-out share (whole "
@@ -95,7 +95,7 @@ def screws(
     center_epochs: int = typer.Option(30, "--center-epochs", min=1),
     centers_from: Path | None = typer.Option(None, "--centers-from", help="Reuse the heatmap network of this "
                                              "model folder instead of training one."),
-    seed: int = typer.Option(0, "--seed"),
+    seed: int = typer.Option(0, "--seed", min=0),
 ) -> None:
     """Screw detector models on simulated drives: the centre-heatmap network, then the screw / artefact CNN
     ensemble on the candidates of every source (about 30 minutes on 2 cores, plus rendering on a fresh run)."""
@@ -129,12 +129,12 @@ def masknet(
     init: Path = typer.Option(None, "--init", help="Fine-tune: start from this checkpoint.pt's weights and config "
                                                    "(fresh optimiser and schedule)."),
     layers: str = typer.Option("1:10", "--layers", help="Layer range MIN:MAX of the simulated training pallets."),
-    train_seed: int = typer.Option(None, "--train-seed", help="Seed of the simulated training pallets "
+    train_seed: int = typer.Option(None, "--train-seed", min=0, help="Seed of the simulated training pallets "
                                                               "(default 410000)."),
     sim_data: Path = typer.Option(None, "--sim-data", help="Folder for the simulated pallets (default OUT/data); "
                                                            "reused when it already holds the same pallets."),
     lr0: float = typer.Option(0.01, "--lr0", min=1e-6, help="Peak learning rate (annealed to 0.0001)."),
-    seed: int = typer.Option(0, "--seed"),
+    seed: int = typer.Option(0, "--seed", min=0),
 ) -> None:
     """MaskNet instance segmentation (RGB + XYZ) on simulated camshaft pallets; lite trains in under an hour."""
     _need_torch()
@@ -170,7 +170,7 @@ def parts(
                                                  "anneals by elapsed time too."),
     resume: bool = typer.Option(False, "--resume", help="Reuse OUT/data and continue from OUT/checkpoint.pt."),
     workers: int = typer.Option(2, "--workers", min=1, help="Processes rendering the drives."),
-    seed: int = typer.Option(0, "--seed"),
+    seed: int = typer.Option(0, "--seed", min=0),
     backbone: str = typer.Option("cnn", "--backbone", help="cnn (a strided conv pyramid; the shipped model, fewer "
                                  "FLOPs per step on a CPU) | vit (MaskNet's ViT + URD branches)."),
 ) -> None:

@@ -117,7 +117,7 @@ def analyze(
 def scan(
     out: Path = typer.Option(..., "--out", help="Scan folder to write."),
     sim: bool = typer.Option(False, "--sim", help="Run the loop in the simulator (the only backend so far)."),
-    seed: int = typer.Option(0, "--seed"),
+    seed: int = typer.Option(0, "--seed", min=0),
     index: int = typer.Option(0, "--index", min=0),
     tubes: str = typer.Option("10:50", "--tubes", help="Tubes in the simulated rack, N or MIN:MAX."),
     types: str = typer.Option("1:4", "--types", help="Tube types, N or MIN:MAX."),

@@ -9,10 +9,17 @@ from typing import Any
 
 import numpy as np
 
-from cellsight.core.errors import ConfigError
+from cellsight.core.errors import ConfigError, read_float, read_int
 
 #: Largest image side we accept; larger sizes are almost certainly a corrupt header.
 MAX_IMAGE_SIDE = 16384
+#: Plausible focal lengths (pixels): a 1 px wide fisheye has f ~ 0.3 px, a 16384 px telephoto image ~ 1e6 px; values
+#: outside this range are unit mix-ups or garbage (fx = 1e300 overflows every projection, 1e-300 divides by ~0).
+FOCAL_RANGE_PX = (1e-3, 1e7)
+#: The principal point may lie outside the image (crops), but not further than this from pixel 0.
+MAX_PRINCIPAL_POINT_PX = 4 * MAX_IMAGE_SIDE
+#: Largest |coefficient| of OpenCV's distortion models in real calibrations is far below this.
+MAX_ABS_DISTORTION = 1e6
 
 
 @dataclass(frozen=True)
@@ -92,42 +99,52 @@ class CameraIntrinsics:
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any], source: str = "camera.json") -> CameraIntrinsics:
+        """Intrinsics from camera.json fields; ConfigError "<source>: <field> ..." for anything but plain numbers
+        (strings, bools, NaN/Infinity, fractional sizes) or values check_intrinsics refuses."""
         missing = [k for k in ("width", "height", "fx", "fy", "cx", "cy") if k not in d]
         if missing:
             raise ConfigError(f"{source}: missing field(s) {', '.join(missing)}")
+        w, h = (read_int(d[k], k, source) for k in ("width", "height"))
+        fx, fy, cx, cy = (read_float(d[k], k, source) for k in ("fx", "fy", "cx", "cy"))
+        dist = d.get("distortion")
+        if dist is not None and not isinstance(dist, list | tuple):
+            raise ConfigError(f"{source}: distortion must be a list of numbers, got {type(dist).__name__}")
+        coeffs = None if not dist else tuple(read_float(x, f"distortion[{i}]", source) for i, x in enumerate(dist))
         try:
-            dist = d.get("distortion")
-            return cls(
-                int(d["width"]),
-                int(d["height"]),
-                float(d["fx"]),
-                float(d["fy"]),
-                float(d["cx"]),
-                float(d["cy"]),
-                None if not dist else tuple(float(x) for x in dist),
-            )
-        except (TypeError, ValueError) as e:
-            if isinstance(e, ConfigError):
-                raise
-            raise ConfigError(f"{source}: intrinsics must be numbers ({e})") from None
+            return cls(w, h, fx, fy, cx, cy, coeffs)
+        except ConfigError as e:
+            raise ConfigError(f"{source}: {e}") from None
 
 
 def check_intrinsics(K: CameraIntrinsics) -> None:
-    """Raise ConfigError unless sizes are positive integers and fx, fy, cx, cy are finite with fx, fy > 0."""
+    """Raise ConfigError unless sizes are positive integers up to MAX_IMAGE_SIDE, fx, fy are finite within
+    FOCAL_RANGE_PX and cx, cy finite within MAX_PRINCIPAL_POINT_PX."""
     for name in ("width", "height"):
         v = getattr(K, name)
-        if not isinstance(v, int | np.integer) or v <= 0:
+        if isinstance(v, bool) or not isinstance(v, int | np.integer) or v <= 0:
             raise ConfigError(f"camera {name} must be a positive integer, got {v!r}")
         if v > MAX_IMAGE_SIDE:
             raise ConfigError(f"camera {name} {v} exceeds the limit of {MAX_IMAGE_SIDE} pixels")
     for name in ("fx", "fy", "cx", "cy"):
         v = getattr(K, name)
+        if isinstance(v, bool) or not isinstance(v, int | float | np.integer | np.floating):
+            raise ConfigError(f"camera {name} must be a number, got {v!r}")
         if not math.isfinite(v):
             raise ConfigError(f"camera {name} must be finite, got {v}")
     if K.fx <= 0 or K.fy <= 0:
         raise ConfigError(f"camera focal lengths must be positive, got fx={K.fx}, fy={K.fy}")
+    lo, hi = FOCAL_RANGE_PX
+    for name in ("fx", "fy"):
+        if not lo <= getattr(K, name) <= hi:
+            raise ConfigError(f"camera {name} {getattr(K, name):g} px is outside the plausible {lo:g}-{hi:g} px")
+    for name in ("cx", "cy"):
+        if abs(getattr(K, name)) > MAX_PRINCIPAL_POINT_PX:
+            raise ConfigError(f"camera {name} {getattr(K, name):g} px is further than {MAX_PRINCIPAL_POINT_PX} px "
+                              "from the image")
     if K.distortion is not None:
         if len(K.distortion) not in (4, 5, 8, 12, 14):
             raise ConfigError(f"distortion must have 4, 5, 8, 12 or 14 OpenCV coefficients, got {len(K.distortion)}")
         if not all(math.isfinite(x) for x in K.distortion):
             raise ConfigError("distortion coefficients must be finite")
+        if max(abs(x) for x in K.distortion) > MAX_ABS_DISTORTION:
+            raise ConfigError(f"distortion coefficients must be within +-{MAX_ABS_DISTORTION:g}")

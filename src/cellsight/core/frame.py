@@ -10,7 +10,11 @@ from __future__ import annotations
 import json
 import math
 import os
+import threading
+import warnings
 import zipfile
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -19,7 +23,7 @@ import cv2
 import numpy as np
 
 from cellsight.core.camera import MAX_IMAGE_SIDE, CameraIntrinsics
-from cellsight.core.errors import ConfigError, InputError, NoDataError
+from cellsight.core.errors import CellsightError, ConfigError, InputError, NoDataError, read_float
 from cellsight.core.geometry import backproject_depth
 from cellsight.core.transforms import check_transform
 
@@ -30,6 +34,14 @@ PLAUSIBLE_MEDIAN_DEPTH_M = (0.02, 20.0)
 #: Depth scales in common use (RealSense D4xx 0.001, D405 0.0001, L515 0.00025, raw metres as mm -> 1.0 ...).
 COMMON_DEPTH_SCALES = (0.001, 0.0001, 0.00025, 0.0005, 0.01, 1e-5)
 MAX_PIXELS = 50_000_000
+#: camera.json / meta.json larger than this are not metadata (16 MiB).
+MAX_JSON_BYTES = 16 << 20
+#: A .npz field that is not an image (K, camera, meta, ...) larger than this is refused before it is read.
+MAX_NPZ_FIELD_BYTES = 16 << 20
+#: .npz fields holding an image (H, W[, C]), checked against MAX_IMAGE_SIDE / MAX_PIXELS before they are read...
+NPZ_IMAGE_FIELDS = ("rgb", "depth", "depth_m")
+#: ... and against this many bytes: a float64 depth_m of MAX_PIXELS (400 MB).
+MAX_NPZ_IMAGE_BYTES = MAX_PIXELS * 8
 
 
 @dataclass
@@ -134,9 +146,11 @@ def _read_png_checked(path: Path, kind: str) -> np.ndarray:
     from PIL import Image, UnidentifiedImageError
 
     try:
-        with Image.open(path) as im:
-            w, h = im.size
-            mode = im.mode
+        with warnings.catch_warnings():  # our own size limit below is the check, with a better message
+            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+            with Image.open(path) as im:
+                w, h = im.size
+                mode = im.mode
     except (UnidentifiedImageError, OSError, SyntaxError, ValueError) as e:
         raise InputError(f"{path}: not a readable image ({e.__class__.__name__})") from None
     except Image.DecompressionBombError:
@@ -147,7 +161,8 @@ def _read_png_checked(path: Path, kind: str) -> np.ndarray:
         raise InputError(
             f"{path} is 8-bit ({mode}); expected 16-bit single-channel depth in units of depth_scale (camera.json)"
         )
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    with _c_stderr_silenced():  # libpng prints its warnings (bad iCCP, CRC errors) straight to the C stderr
+        img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
     if img is None:
         raise InputError(f"{path}: PNG could not be decoded (corrupt or truncated)")
     if kind == "depth":
@@ -167,13 +182,49 @@ def _read_png_checked(path: Path, kind: str) -> np.ndarray:
     return img
 
 
+_SILENCE_LOCK = threading.Lock()
+_silence = {"depth": 0, "saved": -1}  # threads reading PNGs at once share one redirection
+
+
+@contextmanager
+def _c_stderr_silenced() -> Iterator[None]:
+    """Point file descriptor 2 at /dev/null for the duration (C libraries' own warnings, which would print before
+    and bury our one-line error). Python's sys.stderr is untouched when it is not fd 2 (tests); where fd 2 cannot be
+    duplicated nothing happens. Re-entrant and thread-safe: the first caller redirects, the last one restores."""
+    with _SILENCE_LOCK:
+        if _silence["depth"] == 0:
+            try:
+                saved = os.dup(2)
+                devnull = os.open(os.devnull, os.O_WRONLY)
+                os.dup2(devnull, 2)
+                os.close(devnull)
+            except OSError:
+                saved = -1
+            _silence["saved"] = saved
+        _silence["depth"] += 1
+    try:
+        yield
+    finally:
+        with _SILENCE_LOCK:
+            _silence["depth"] -= 1
+            if _silence["depth"] == 0 and _silence["saved"] >= 0:
+                os.dup2(_silence["saved"], 2)
+                os.close(_silence["saved"])
+                _silence["saved"] = -1
+
+
 def _read_json(path: Path) -> Any:
     try:
-        return json.loads(path.read_text())
+        if path.stat().st_size > MAX_JSON_BYTES:
+            raise ConfigError(f"{path}: {path.stat().st_size} bytes is too large for a metadata file "
+                              f"(limit {MAX_JSON_BYTES >> 20} MiB)")
+        return json.loads(path.read_text(encoding="utf-8-sig"))  # utf-8-sig: a BOM (Windows editors) is fine
     except json.JSONDecodeError as e:
         raise ConfigError(f"{path}: invalid JSON ({e.msg} at line {e.lineno})") from None
     except UnicodeDecodeError:
         raise ConfigError(f"{path}: not UTF-8 text") from None
+    except RecursionError:
+        raise ConfigError(f"{path}: JSON nested too deeply") from None
     except OSError as e:
         raise InputError(f"{path}: cannot read ({e.strerror})") from None
 
@@ -182,12 +233,8 @@ def _camera_from_dict(cam: Any, source: str) -> tuple[CameraIntrinsics, float, n
     if not isinstance(cam, dict):
         raise ConfigError(f"{source}: expected a JSON object")
     K = CameraIntrinsics.from_dict(cam, source)
-    scale = cam.get("depth_scale", DEFAULT_DEPTH_SCALE)
-    try:
-        scale = float(scale)
-    except (TypeError, ValueError):
-        raise ConfigError(f"{source}: depth_scale must be a number, got {scale!r}") from None
-    if not (math.isfinite(scale) and scale > 0):
+    scale = read_float(cam.get("depth_scale", DEFAULT_DEPTH_SCALE), "depth_scale", source)
+    if not scale > 0:
         raise ConfigError(f"{source}: depth_scale must be a positive number, got {scale}")
     T = cam.get("T_world_camera")
     if T is not None:
@@ -237,55 +284,127 @@ def load_frame(path: str | os.PathLike[str], check_depth: bool = True) -> RGBDFr
     return RGBDFrame(K, rgb, depth, T, meta, scale)
 
 
+def _npz_headers(z: Any, p: Path) -> None:
+    """Refuse object arrays and oversized fields from their .npy headers, before any array is read."""
+    for name in z.files:
+        try:
+            with z.zip.open(name + ".npy") as f:
+                version = np.lib.format.read_magic(f)
+                read = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+                shape, _, dtype = read(f)
+        except (KeyError, OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
+            raise InputError(f"{p}: not a readable .npz (field {name!r}: {e.__class__.__name__})") from None
+        if dtype.hasobject:
+            raise InputError(f"{p}: field {name!r} holds Python objects; only plain numeric/text arrays are read")
+        nbytes = math.prod(shape) * dtype.itemsize
+        if name in NPZ_IMAGE_FIELDS:
+            h, w = (tuple(shape) + (1, 1))[:2]
+            if h > MAX_IMAGE_SIDE or w > MAX_IMAGE_SIDE or h * w > MAX_PIXELS or nbytes > MAX_NPZ_IMAGE_BYTES:
+                raise InputError(f"{p}: {name} of shape {tuple(shape)} {dtype} exceeds the size limit "
+                                 f"({MAX_IMAGE_SIDE} px a side, {MAX_PIXELS} px, {MAX_NPZ_IMAGE_BYTES >> 20} MiB)")
+        elif nbytes > MAX_NPZ_FIELD_BYTES:
+            raise InputError(f"{p}: field {name!r} of shape {tuple(shape)} is too large "
+                             f"(limit {MAX_NPZ_FIELD_BYTES >> 20} MiB)")
+
+
+def _npz_scalar(v: np.ndarray, name: str, p: Path) -> Any:
+    if v.size != 1:
+        raise ConfigError(f"{p}: {name} must be a single value, got an array of shape {v.shape}")
+    return v.item()
+
+
+def _npz_K(v: np.ndarray, p: Path) -> dict[str, float]:
+    """fx, fy, cx, cy of a 3x3 pinhole K (9 numbers); anything else (skew, a projective last row) is refused."""
+    if not (np.issubdtype(v.dtype, np.integer) or np.issubdtype(v.dtype, np.floating)):
+        raise ConfigError(f"{p}: K must be a 3x3 matrix of numbers, got dtype {v.dtype}")
+    if v.size != 9:
+        raise ConfigError(f"{p}: K must be a 3x3 matrix (9 values), got shape {v.shape}")
+    K = v.astype(float).reshape(3, 3)
+    if not np.all(np.isfinite(K)):
+        raise ConfigError(f"{p}: K contains NaN or infinite values")
+    if K[0, 1] != 0 or K[1, 0] != 0 or not np.array_equal(K[2], [0.0, 0.0, 1.0]):
+        raise ConfigError(f"{p}: K must be a pinhole matrix [[fx, 0, cx], [0, fy, cy], [0, 0, 1]], "
+                          f"got {np.round(K, 6).tolist()}")
+    return {"fx": K[0, 0], "fy": K[1, 1], "cx": K[0, 2], "cy": K[1, 2]}
+
+
+def _npz_image(data: dict[str, np.ndarray], name: str, p: Path, kind: str) -> np.ndarray | None:
+    """``data[name]`` checked for the layout of ``kind``: rgb (H, W, 3) uint8, raw (H, W) uint16, metres (H, W)
+    float."""
+    a = data.get(name)
+    if a is None:
+        return None
+    if kind == "rgb" and (a.dtype != np.uint8 or a.ndim != 3 or a.shape[2] != 3):
+        raise InputError(f"{p}: rgb must be (H, W, 3) uint8, got {a.shape} {a.dtype}")
+    if kind == "raw":
+        if a.dtype == np.uint8:
+            raise InputError(f"{p}: depth is 8-bit; expected 16-bit depth in units of depth_scale")
+        if a.dtype != np.uint16:
+            raise InputError(f"{p}: depth is {a.dtype}; expected uint16 units of depth_scale (or float 'depth_m')")
+    if kind == "metres" and not np.issubdtype(a.dtype, np.floating):
+        raise InputError(f"{p}: depth_m must be float metres, got {a.dtype} (integer sensor units go in 'depth' "
+                         "as uint16 with a depth_scale)")
+    if kind != "rgb" and a.ndim != 2:
+        raise InputError(f"{p}: {name} must be a 2-D (H, W) image, got shape {a.shape}")
+    return a
+
+
 def _load_npz(p: Path, check_depth: bool) -> RGBDFrame:
     try:
         with np.load(p, allow_pickle=False) as z:
+            _npz_headers(z, p)
             data = {k: z[k] for k in z.files}
     except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
         raise InputError(f"{p}: not a readable .npz ({e.__class__.__name__})") from None
+    rgb = _npz_image(data, "rgb", p, "rgb")
+    depth_m = _npz_image(data, "depth_m", p, "metres")
+    raw = _npz_image(data, "depth", p, "raw") if depth_m is None else None
     if "camera" in data:
         cam = _json_field(data["camera"], f"{p}: camera")
     else:
-        cam = {k: data[k].item() for k in ("width", "height", "fx", "fy", "cx", "cy", "depth_scale") if k in data}
+        cam = {k: _npz_scalar(data[k], k, p) for k in ("width", "height", "fx", "fy", "cx", "cy", "depth_scale")
+               if k in data}
         if "K" in data:
-            Km = np.asarray(data["K"], dtype=float).reshape(3, 3)
-            cam.update(fx=Km[0, 0], fy=Km[1, 1], cx=Km[0, 2], cy=Km[1, 2])
+            cam.update(_npz_K(data["K"], p))
         for k in ("T_world_camera", "distortion"):
             if k in data:
                 cam[k] = data[k].tolist()
-        img = data.get("rgb", data.get("depth", data.get("depth_m")))
-        if img is not None and "width" not in cam:
+        img = next((a for a in (rgb, raw, depth_m) if a is not None), None)
+        if img is not None and "width" not in cam and "height" not in cam:
             cam["height"], cam["width"] = int(img.shape[0]), int(img.shape[1])
     K, scale, T = _camera_from_dict(cam, f"{p}: camera")
-    rgb = data.get("rgb")
-    if rgb is not None and (rgb.dtype != np.uint8 or rgb.ndim != 3):
-        raise InputError(f"{p}: rgb must be (H, W, 3) uint8, got {rgb.shape} {rgb.dtype}")
+    for name, a in (("rgb", rgb), ("depth_m", depth_m), ("depth", raw)):
+        if a is not None and a.shape[:2] != K.shape:
+            raise InputError(f"{p}: {name} is {a.shape[1]}x{a.shape[0]} but the camera is {K.width}x{K.height}")
     depth = None
-    if "depth_m" in data:
-        depth = np.asarray(data["depth_m"], dtype=np.float32).copy()
-        depth[~(depth > 0)] = np.nan
+    if depth_m is not None:
+        with np.errstate(over="ignore", invalid="ignore"):  # float64 beyond float32: inf, then no measurement
+            depth = depth_m.astype(np.float32)
+        depth[~(np.isfinite(depth) & (depth > 0))] = np.nan
         if check_depth:
             check_depth_plausible(np.nan_to_num(depth, nan=0.0), 1.0, f"{p}: depth_m")
-    elif "depth" in data:
-        raw = data["depth"]
-        if raw.dtype == np.uint8:
-            raise InputError(f"{p}: depth is 8-bit; expected 16-bit depth in units of depth_scale")
-        if raw.dtype != np.uint16:
-            raise InputError(f"{p}: depth is {raw.dtype}; expected uint16 units of depth_scale (or float 'depth_m')")
+    elif raw is not None:
         if check_depth:
             check_depth_plausible(raw, scale, f"{p}: depth")
         depth = _depth_from_raw(raw, scale)
     meta = _json_field(data["meta"], f"{p}: meta") if "meta" in data else {}
     if not isinstance(meta, dict):
         meta = {"value": meta}
-    return RGBDFrame(K, rgb, depth, T, meta, scale)
+    try:
+        return RGBDFrame(K, rgb, depth, T, meta, scale)
+    except CellsightError as e:
+        raise type(e)(f"{p}: {e}") from None
 
 
 def _json_field(value: np.ndarray, source: str) -> Any:
+    if value.dtype.kind not in "US" or value.size != 1:
+        raise ConfigError(f"{source}: expected a JSON string, got an array of {value.dtype} {value.shape}")
     try:
-        return json.loads(str(value))
+        return json.loads(str(value.item() if value.dtype.kind == "U" else value.item().decode("utf-8", "replace")))
     except json.JSONDecodeError as e:
         raise ConfigError(f"{source}: invalid JSON ({e.msg})") from None
+    except RecursionError:
+        raise ConfigError(f"{source}: JSON nested too deeply") from None
 
 
 def depth_to_u16(depth_m: np.ndarray, depth_scale: float) -> np.ndarray:

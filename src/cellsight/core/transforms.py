@@ -61,10 +61,16 @@ def invert(T: np.ndarray) -> np.ndarray:
 
 def from_xyz_quat(xyz: Sequence[float], quat_xyzw: Sequence[float]) -> np.ndarray:
     """4x4 from a translation and a unit quaternion in (x, y, z, w) order (ROS / SciPy order)."""
-    q = np.asarray(quat_xyzw, dtype=float)
+    try:
+        q = np.asarray(quat_xyzw, dtype=float)
+        t = np.asarray(xyz, dtype=float)
+    except (TypeError, ValueError):
+        raise InputError("xyz and quat_xyzw must be lists of numbers") from None
     if q.shape != (4,) or not np.all(np.isfinite(q)) or np.linalg.norm(q) < 1e-12:
-        raise InputError(f"quaternion must be 4 finite numbers (x, y, z, w), not all zero; got {list(quat_xyzw)}")
-    return make_transform(Rotation.from_quat(q).as_matrix(), xyz)
+        raise InputError(f"quaternion must be 4 finite numbers (x, y, z, w), not all zero; got {q.tolist()}")
+    if t.shape != (3,) or not np.all(np.isfinite(t)):
+        raise InputError(f"xyz must be 3 finite numbers, got {t.tolist()}")
+    return make_transform(Rotation.from_quat(q).as_matrix(), t)
 
 
 def to_xyz_quat(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -13,7 +13,7 @@ Assumed figures (ours, documented so the benchmark can be reproduced and changed
   settling; 0.15 m vertical approach and retreat at every pick/place; magnet on 0.3 s, off 0.2 s; 180 deg wrist turn
   0.8 s; platform sensor 0.1 s. Vision: 0.6 s capture (structured light) plus the measured planning time; it runs
   while the robot is away from the pallet (platform and conveyor legs), so only the excess adds to the cycle.
-- Manual handling (Table 5 of the paper): the figures below are placeholders to be replaced by the paper's.
+- Manual handling and the paper's robot: Table 5 of the paper (``TABLE5``), in the same units as ours.
 """
 
 from __future__ import annotations
@@ -24,8 +24,14 @@ import numpy as np
 
 from cellsight.hw.motion import MotionModel
 
-#: Manual handling time per camshaft (s) by length class. ASSUMED placeholders, not the paper's Table 5 values.
-MANUAL_S_PER_PART = {"short": 20.0, "medium": 22.0, "long": 25.0}
+#: The paper's Table 5 (real cell): 160 camshafts per length (600 / 700 / 800 mm: our short / medium / long classes'
+#: upper ends), manual handling 120 / 110 / 130 min, the robot 80 min, success 98 / 98 / 96 %.
+TABLE5 = {"parts": 160, "manual_min": {"short": 120.0, "medium": 110.0, "long": 130.0}, "robot_min": 80.0,
+          "success": {"short": 0.98, "medium": 0.98, "long": 0.96}}
+#: Manual handling time per camshaft (s) by length class, from Table 5 (45.0 / 41.25 / 48.75 s).
+MANUAL_S_PER_PART = {k: 60 * v / TABLE5["parts"] for k, v in TABLE5["manual_min"].items()}
+#: The paper's robot time per camshaft (s): 80 min / 160 = 30 s.
+PAPER_ROBOT_S_PER_PART = 60 * TABLE5["robot_min"] / TABLE5["parts"]
 
 
 @dataclass(frozen=True)

@@ -286,7 +286,7 @@ def _look(ps: PalletScene, station: int, renderer: Any, sensor: Any, capture_ind
 
 def summarize(runs: list[PalletRun], length_class: str | None = None) -> dict[str, Any]:
     """success_rate, picks, failures, halted, grasp_err_mm {mean, max, std}, cycle time, double/missed picks."""
-    from cellsight.hw.pallet_cell import MANUAL_S_PER_PART
+    from cellsight.hw.pallet_cell import MANUAL_S_PER_PART, PAPER_ROBOT_S_PER_PART, TABLE5
 
     recs = [r for run in runs for r in run.records]
     ok = [r for r in recs if r["success"]]
@@ -309,8 +309,14 @@ def summarize(runs: list[PalletRun], length_class: str | None = None) -> dict[st
         # Robot time per shaft moved, failed attempts included.
         per_part = float(cyc.sum() / picks)
         manual = MANUAL_S_PER_PART.get(length_class or "", float(np.mean(list(MANUAL_S_PER_PART.values()))))
+        n = TABLE5["parts"]
         out["cycle_s"] = {"per_part": round(per_part, 3), "parts_per_hour": round(3600 / per_part, 1),
-                          "manual_s_per_part_assumed": manual, "speedup_vs_manual": round(manual / per_part, 3)}
+                          "manual_s_per_part": round(manual, 3), "speedup_vs_manual": round(manual / per_part, 3),
+                          "paper_robot_s_per_part": PAPER_ROBOT_S_PER_PART,
+                          # Table 5's units: minutes for 160 camshafts (ours simulated, the paper's a real cell)
+                          "minutes_per_160": round(per_part * n / 60, 1),
+                          "paper_manual_minutes_per_160": round(manual * n / 60, 1),
+                          "paper_robot_minutes_per_160": TABLE5["robot_min"]}
     return out
 
 

@@ -100,3 +100,34 @@ def test_what_is_not_a_camshaft_is_refused_with_its_reason(points, why):
     ok, reason, _ = verify_shaft(points, UP, PRODUCT)
     assert not ok
     assert any(w in reason for w in why.split("|")), reason
+
+
+def test_simulated_scenes_without_camshafts_plan_nothing(tmp_path):
+    """An emptied pallet (deck only) and a hard-drive scene: no_parts, nothing planned, with either segmenter."""
+    from cellsight.cells.depalletize import PlanConfig, plan_frame
+    from cellsight.core.frame import load_frame
+    from cellsight.sim.scenes.hdd import write_hdd_scene
+    from cellsight.sim.scenes.pallet import PalletConfig, write_pallet_scene
+
+    empty = write_pallet_scene(tmp_path / "empty", 5, 0, PalletConfig(layers=(0, 0), top_remaining=(0, 0)))
+    drive = write_hdd_scene(tmp_path / "hdd", 5, 0)
+    frames = [load_frame(empty / "station0"), load_frame(drive / "rgbd")]
+    for f in frames:
+        for seg in ("depth", "masknet"):
+            plan = plan_frame(f, PlanConfig(segmenter=seg))
+            assert plan.status == "no_parts" and plan.pick_order == [], (seg, [g.reason for g in plan.grasps])
+
+
+def test_simulated_camshafts_pass_the_product_check(tmp_path):
+    """Every uncovered shaft of a simulated pallet that the plan picks is verified as the product (recall kept)."""
+    from cellsight.cells.depalletize import PlanConfig, plan_frame
+    from cellsight.core.frame import load_frame
+    from cellsight.sim.scenes.pallet import PalletConfig, write_pallet_scene
+
+    root = write_pallet_scene(tmp_path / "p", 11, 0, PalletConfig(layers=(2, 2), top_remaining=(16, 16)))
+    f = load_frame(root / "station0")
+    with_check = plan_frame(f, PlanConfig())
+    without = plan_frame(f, PlanConfig(verify=False))
+    assert with_check.status == "ok" and len(without.pick_order) >= 6
+    assert with_check.pick_order == without.pick_order
+    assert all(with_check.verified[with_check.index(i)] for i in with_check.pick_order)

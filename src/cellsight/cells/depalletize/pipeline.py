@@ -13,6 +13,8 @@ from typing import Any
 import numpy as np
 
 from cellsight.cells.depalletize.grasp import GraspConfig, GraspEstimate, estimate_grasp, up_from_handeye
+from cellsight.cells.depalletize.product import ProductModel, load_product
+from cellsight.cells.depalletize.verify import ShaftFit, verify_shaft
 from cellsight.core.frame import RGBDFrame
 from cellsight.core.instances import Instances
 from cellsight.segment.depth import get_segmenter
@@ -31,6 +33,10 @@ class PlanConfig:
     #: are dropped, then the largest 8-connected piece is kept. None: masks as the segmenter gives them.
     depth_band_m: float | None = 0.03
     depth_grow_m: float = 0.008  # ... and grown by up to this much within that band (a mask end short of the shaft's)
+    #: The product every candidate is verified against in 3-D (verify.py); None: camshaft_any, every simulated
+    #: length. A candidate that is not the product is listed with its reason and never enters the pick order.
+    product: ProductModel | None = None
+    verify: bool = True
 
 
 def refine_with_depth(masks: np.ndarray, depth_m: np.ndarray, band_m: float, grow_px: int = 0) -> np.ndarray:
@@ -66,7 +72,10 @@ class DepalletPlan:
     pick_order: list[int]
     grasp_robot_m: np.ndarray | None
     timing_ms: dict[str, float]
-    status: str = "ok"
+    status: str = "ok"  # "ok", or "no_parts" when no candidate is the product (pick_order is then empty)
+    fits: list[ShaftFit | None] = field(default_factory=list)  # the product check's measurements, per instance
+    product: str | None = None
+    verified: list[bool] = field(default_factory=list)  # per instance: it is the product (True when not checked)
 
     def index(self, instance_id: int) -> int:
         return self.ids.index(instance_id)
@@ -88,8 +97,10 @@ class DepalletPlan:
                 "visible_length_m": round(g.visible_length_m, 4), "full_length_m": round(g.full_length_m, 4),
                 "covered": g.covered, "pickable": iid in self.pick_order, "reason": g.reason,
             }
+            if k < len(self.fits) and self.fits[k] is not None:
+                d["product_check"] = {"ok": self.verified[k], **self.fits[k].to_json()}
             out.append(d)
-        return {"status": self.status, "instances": out, "pick_order": list(self.pick_order),
+        return {"status": self.status, "product": self.product, "instances": out, "pick_order": list(self.pick_order),
                 "timing_ms": {k: round(v, 2) for k, v in self.timing_ms.items()}}
 
 
@@ -125,13 +136,21 @@ def plan_frame(frame: RGBDFrame, config: PlanConfig | None = None, T_robot_camer
         inst = inst[np.flatnonzero(inst.masks.any((1, 2)))]
     t1 = time.perf_counter()
     up = up_from_handeye(T_robot_camera)
+    product = (config.product or load_product(None)) if config.verify else None
     grasps: list[GraspEstimate] = []
+    fits: list[ShaftFit | None] = []
+    verified: list[bool] = []
     if len(inst):
         xyz = frame.xyz()
         for k in range(len(inst)):
             g = estimate_grasp(xyz, inst.masks[k], frame.intrinsics, up, config.grasp, inst.boxes_xyxy[k])
-            g.reason = _reject_reason(g, float(inst.scores[k]), config.grasp)
+            ok, why, fit = True, "", None
+            if product is not None:
+                ok, why, fit = verify_shaft(xyz[inst.masks[k]], up, product)
+            g.reason = why or _reject_reason(g, float(inst.scores[k]), config.grasp)
             grasps.append(g)
+            fits.append(fit)
+            verified.append(ok)
     ids = list(range(1, len(inst) + 1))
     pickable = [i for i, g in zip(ids, grasps) if not g.reason]
     # Highest first (regional height); within a layer, by position across the rows so moves stay short.
@@ -149,4 +168,6 @@ def plan_frame(frame: RGBDFrame, config: PlanConfig | None = None, T_robot_camer
         robot = G @ T[:3, :3].T + T[:3, 3]
     t2 = time.perf_counter()
     timing = {"segment": 1000 * (t1 - t0), "grasp": 1000 * (t2 - t1), "total": 1000 * (t2 - t0)}
-    return DepalletPlan(inst, grasps, ids, order, robot, timing)
+    status = "ok" if any(verified) else "no_parts"
+    return DepalletPlan(inst, grasps, ids, order, robot, timing, status, fits,
+                        None if product is None else product.name, verified)

@@ -44,6 +44,10 @@ class GapConfig:
     roi_camera_m: tuple[float, float, float, float, float, float] | None = None  # paper's passthrough; None = auto
     object_min_height_m: float = 0.008   # auto ROI: this far above the support plane is the object
     plane_threshold_m: float = 0.0015    # RANSAC inlier distance for the support plane
+    #: The support is the lowest extended plane: a plane this share of the points lie this far beneath is not it
+    #: (10 mm: well past sensor noise and below any drive's lowest step; 5 %: an extended surface, not outliers).
+    support_below_m: float = 0.010
+    support_min_share: float = 0.05
     voxel_m: float = 0.001               # voxel grid for outlier removal and clustering
     outlier_neighbors: int = 16          # statistical outlier removal (Open3D)
     outlier_std_ratio: float = 2.5
@@ -69,9 +73,28 @@ class GapConfig:
 # --- steps -------------------------------------------------------------------------------------------------------
 
 def support_plane(points: np.ndarray, config: GapConfig) -> tuple[np.ndarray, float]:
-    """The table (dominant plane) as (unit normal toward the camera, d): height = n . p + d."""
+    """The support (table, bin floor) as (unit normal toward the camera, d): height = n . p + d.
+
+    The support carries everything, so it is the lowest extended plane, not necessarily the dominant one: the
+    dominant plane (seeded RANSAC) is taken, then, while at least ``support_min_share`` of the points lie more than
+    ``support_below_m`` beneath it (the top of a box in a bin, the table seen past a drive's edge on a wall...), the
+    plane is refitted to those points and kept when it holds at least that share itself."""
+    normal, d, _ = _plane_toward_camera(points, config)
+    n = len(points)
+    for _ in range(3):  # a bin on a table on a floor is as deep as scenes go
+        below = points[points @ normal + d < -config.support_below_m]
+        if len(below) < config.support_min_share * n:
+            break
+        n2, d2, inliers = _plane_toward_camera(below, config)
+        if inliers < config.support_min_share * n:
+            break
+        normal, d = n2, d2
+    return normal, d
+
+
+def _plane_toward_camera(points: np.ndarray, config: GapConfig) -> tuple[np.ndarray, float, int]:
     plane = fit_plane(points, threshold=config.plane_threshold_m, iterations=300, max_points=15000)
-    return plane.normal, plane.d
+    return plane.normal, plane.d, len(plane.inliers)
 
 
 def auto_roi(height_img: np.ndarray, config: GapConfig) -> np.ndarray:
