@@ -300,3 +300,147 @@ def test_bench_quick(sim_runs, tmp_path, capsys):
     assert s["precision"] >= 0.75 and s["recall"] >= 0.75, s["variants"]
     assert s["volume_error_mean"] is not None and s["volume_error_mean"] <= 0.35
     assert "ours (surface + dbscan + footprint)" in o and "summary in" in o
+
+
+# ------------------------------------------------------------------------------------------ disassembly parts
+
+def png_header_only(path: Path, width: int, height: int) -> Path:
+    """A valid PNG header announcing ``width`` x ``height`` RGB with almost no pixel data: the size check must
+    refuse it before any decoding."""
+    import struct
+    import zlib
+
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
+
+    ihdr = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
+    path.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", ihdr) + chunk(b"IDAT", zlib.compress(b"\0" * 16))
+                     + chunk(b"IEND", b""))
+    return path
+
+
+@pytest.fixture(scope="module")
+def flat_drive(tmp_path_factory) -> Path:
+    """A drive with its lid off on the flat table (full size: the shipped parts model's training look)."""
+    cfg = HddConfig(stages=("lid_off",), brands=("brand_b",), table_states=("flat",), damaged_p=0.0,
+                    misplaced_p=0.0)
+    return write_hdd_scene(tmp_path_factory.mktemp("parts_cli") / "s", 3, 0, cfg)
+
+
+def parts_cli(capsys, src: Path, out: Path, *extra: str) -> tuple[int, str, str]:
+    return run(capsys, ["disassembly", "parts", str(src), "--out", str(out), *extra])
+
+
+def check_parts_doc(doc: dict, size: tuple[int, int]) -> None:
+    from cellsight.core.classes import PART_CLASSES
+
+    assert doc["image"] == {"width": size[0], "height": size[1]}
+    for k, p in enumerate(doc["parts"]):
+        assert p["id"] == k and PART_CLASSES[p["class_id"]] == p["class"] and 0 < p["score"] <= 1
+        assert len(p["box_xyxy"]) == 4 and len(p["center_px"]) == 2
+        assert p["mask"]["size"] == [size[1], size[0]] and isinstance(p["mask"]["counts"], str)
+        m = decode_mask(p["mask"])
+        assert m.shape == (size[1], size[0]) and m.sum() == p["area_px"] > 0
+
+
+def top_view_truth(scene: Path) -> tuple[np.ndarray, float]:
+    """(top RGB, true px per mm): the drive's top rectangle projected into the top camera (as in
+    tests/cells/disassembly/test_localize.py)."""
+    from cellsight.core.geometry import project_points, transform_points
+
+    gt = json.loads((scene / "gt.json").read_text())
+    f = load_frame(scene / "top", check_depth=False)
+    c = np.array([[-147, -101.6, 0], [147, -101.6, 0], [147, 101.6, 0], [-147, 101.6, 0]]) / 2000
+    c[:, 2] = gt["surface_height_mm"] / 1000
+    uv, _ = project_points(transform_points(np.linalg.inv(f.T_world_camera) @ np.array(gt["T_world_drive"]), c),
+                           f.intrinsics)
+    sides = np.linalg.norm(np.roll(uv, -1, axis=0) - uv, axis=1)
+    return f.rgb, float((sides[[0, 2]].mean() / 147 + sides[[1, 3]].mean() / 101.6) / 2)
+
+
+def test_parts_on_a_plain_photo(flat_drive, tmp_path, capsys):
+    rgb, scale = top_view_truth(flat_drive)
+    photo, out, ov = tmp_path / "photo.jpg", tmp_path / "parts.json", tmp_path / "ov.png"
+    cv2.imwrite(str(photo), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 90])
+    rc, o, e = parts_cli(capsys, photo, out, "--overlay", str(ov))
+    assert rc == 0, o + e
+    doc = json.loads(out.read_text())
+    assert doc["status"] == "ok" and doc["source"] == "photo" and doc["scale_source"] == "drive_outline"
+    assert abs(doc["scale_px_per_mm"] / scale - 1) <= 0.03 and doc["drive"]["form_factor"] == "3.5"
+    check_parts_doc(doc, (1024, 768))
+    assert {"base", "platter"} <= {p["class"] for p in doc["parts"]}, [p["class"] for p in doc["parts"]]
+    assert cv2.imread(str(ov)).shape == (768, 1024, 3) and "px/mm (drive_outline)" in o
+    # Another aspect ratio and size: padded for the model, masks at the photo's resolution, the same parts.
+    crop = tmp_path / "crop.png"
+    cv2.imwrite(str(crop), cv2.cvtColor(cv2.resize(rgb[40:728, 60:964], (1130, 860)), cv2.COLOR_RGB2BGR))
+    rc, o, e = parts_cli(capsys, crop, tmp_path / "crop.json")
+    assert rc == 0, o + e
+    doc2 = json.loads((tmp_path / "crop.json").read_text())
+    check_parts_doc(doc2, (1130, 860))
+    assert {"base", "platter"} <= {p["class"] for p in doc2["parts"]}
+    assert abs(doc2["scale_px_per_mm"] / (scale * 1130 / 904) - 1) <= 0.03
+
+
+def test_parts_on_scene_and_frame_folders(flat_drive, tmp_path, capsys):
+    rc, o, e = parts_cli(capsys, flat_drive, tmp_path / "a.json")
+    assert rc == 0, o + e
+    doc = json.loads((tmp_path / "a.json").read_text())
+    assert doc["source"] == "scene" and doc["status"] == "ok" and doc["scale_source"] == "drive_outline"
+    assert all(p["image"] == "top" for p in doc["parts"]) and doc["parts"]
+    check_parts_doc(doc, (1024, 768))
+    rc, o, e = parts_cli(capsys, flat_drive / "rgbd", tmp_path / "b.json")  # the 45-degree RGB-D frame
+    assert rc == 0, o + e
+    doc = json.loads((tmp_path / "b.json").read_text())
+    assert doc["source"] == "frame" and doc["scale_source"] == "depth" and doc["scale_px_per_mm"] > 0
+
+
+def test_parts_no_drive_is_a_status(tmp_path, capsys):
+    img = tmp_path / "noise.png"
+    cv2.imwrite(str(img), np.random.default_rng(0).integers(0, 256, (480, 640, 3), dtype=np.uint8))
+    rc, o, e = parts_cli(capsys, img, tmp_path / "p.json")
+    assert rc == 0, o + e
+    doc = json.loads((tmp_path / "p.json").read_text())
+    assert doc["status"] == "no_drive" and doc["scale_px_per_mm"] is None and doc["scale_source"] is None
+    assert doc["drive"]["found"] is False and doc["drive"]["reason"] and "no scale" in o
+
+
+@pytest.fixture
+def bad_photos(flat_drive, tmp_path) -> dict[str, Path]:
+    ok, buf = cv2.imencode(".jpg", cv2.imread(str(flat_drive / "top" / "rgb.png")))
+    (tmp_path / "trunc.jpg").write_bytes(buf.tobytes()[: len(buf) // 2])
+    cv2.imwrite(str(tmp_path / "one.png"), np.zeros((1, 1, 3), np.uint8))
+    (tmp_path / "garbage.jpg").write_bytes(b"\xff\xd8 not really a jpeg")
+    (tmp_path / "no_camera").mkdir()
+    return {"truncated": tmp_path / "trunc.jpg", "one_pixel": tmp_path / "one.png", "garbage": tmp_path /
+            "garbage.jpg", "huge": png_header_only(tmp_path / "huge.png", 10000, 10000), "missing": tmp_path /
+            "nope.png", "no_camera": tmp_path / "no_camera"}
+
+
+@pytest.mark.parametrize("case, word", [("truncated", "truncated"), ("one_pixel", "too small"),
+                                        ("garbage", "not a readable image"), ("huge", "size limit"),
+                                        ("missing", "no such"), ("no_camera", "expected a photo")])
+def test_parts_bad_input_exits_3(bad_photos, tmp_path, capsys, case, word):
+    out = tmp_path / "p.json"
+    rc, o, e = parts_cli(capsys, bad_photos[case], out)
+    lines = error_lines(o, e)
+    assert rc == 3 and len(lines) == 1 and word in lines[0], o + e
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("argv, code, word", [(["--form-factor", "5.25"], 2, "--form-factor"),
+                                              (["--model", "/nonexistent/model"], 3, "no such parts model")])
+def test_parts_bad_options(flat_drive, tmp_path, capsys, argv, code, word):
+    rc, o, e = parts_cli(capsys, flat_drive / "top" / "rgb.png", tmp_path / "p.json", *argv)
+    lines = error_lines(o, e)
+    assert rc == code and len(lines) == 1 and word in lines[0], o + e
+
+
+def test_parts_rgbxyz_model_needs_depth(flat_drive, tmp_path, capsys):
+    from cellsight.cells.disassembly.parts import MODELS_DIR
+
+    if not (MODELS_DIR / "parts_rgbxyz" / "masknet.onnx").is_file():
+        pytest.skip("no shipped rgbxyz parts model")
+    rc, o, e = parts_cli(capsys, flat_drive / "top" / "rgb.png", tmp_path / "p.json", "--model",
+                         str(MODELS_DIR / "parts_rgbxyz"))
+    lines = error_lines(o, e)
+    assert rc == 3 and len(lines) == 1 and "needs depth" in lines[0], o + e

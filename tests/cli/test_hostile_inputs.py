@@ -16,6 +16,7 @@ import warnings
 import zipfile
 import zlib
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -484,3 +485,275 @@ def test_negative_seed_is_a_usage_error(capsys, tmp_path, argv):
     out = tmp_path / "out"
     run(capsys, [out if a == "OUT" else a for a in argv], 2, "--seed")
     assert not out.exists()
+
+
+# -- outputs (item 5): atomic, checked before anything is written; leftovers of the review -------------------------
+
+def _tree(root: Path) -> dict[str, str]:
+    """Every path under ``root`` with a hash of its bytes ("<dir>" for folders): what a refused run must not change."""
+    import hashlib
+
+    return {str(p.relative_to(root)): "<dir>" if p.is_dir() else hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(root.rglob("*"))}
+
+
+def _no_temp_files(root: Path) -> None:
+    left = [p for p in root.rglob("*") if p.name.endswith(".tmp")]
+    assert not left, left
+
+
+@pytest.fixture
+def state_json(tmp_path) -> Path:
+    p = tmp_path / "in" / "state.json"
+    assert main(["-q", "collect", "random-state", "--tubes", "4", "--seed", "1", "--out", str(p)]) == 0
+    return p
+
+
+def _sim_scan(tmp_path: Path) -> Path:
+    out = tmp_path / "in" / "sim"
+    assert main(["-q", "sim", "tuberack", "--n", "1", "--tubes", "3", "--types", "1", "--sensor", "ideal",
+                 "--out", str(out)]) == 0
+    return out
+
+
+FILE_AS_FOLDER = {  # OUT is a path below a plain file
+    "sim tuberack": ["sim", "tuberack", "--n", "1", "--sensor", "ideal", "--out", "OUT"],
+    "sim handeye": ["sim", "handeye", "--n", "3", "--out", "OUT"],
+    "record": ["record", "--camera", "sim", "--n", "1", "--out", "OUT"],
+    "collect random-state": ["collect", "random-state", "--out", "OUT"],
+    "collect rearrange": ["collect", "rearrange", "--initial", "STATE", "--steps", "1", "--depth-only", "--out", "OUT"],
+    "info --out": ["info", "FRAME", "--out", "OUT"],
+    "calibrate points --out": ["calibrate", "points", "PAIRS", "--out", "OUT"],
+    "bench sim --out": ["bench", "sim", "--quick", "--out", "OUT"],
+    "types backup": ["types", "backup", "OUT", "--library", "LIB"],
+}
+
+
+def _fill(argv: list[str], tmp_path: Path, out: Path, state: Path | None = None) -> list:
+    subst: dict[str, Any] = {"OUT": out, "STATE": state}
+    (tmp_path / "in").mkdir(exist_ok=True)
+    if "FRAME" in argv:
+        subst["FRAME"] = _frame(tmp_path / "in", _cam())
+    if "PAIRS" in argv:
+        subst["PAIRS"] = _csv(tmp_path / "in" / "pairs.csv", *_pairs())
+    if "LIB" in argv:
+        from cellsight.recognize.library import TypeLibrary
+
+        TypeLibrary(tmp_path / "in" / "lib.sqlite").close()
+        subst["LIB"] = tmp_path / "in" / "lib.sqlite"
+    return [subst.get(a, a) for a in argv]
+
+
+@pytest.mark.parametrize("case", list(FILE_AS_FOLDER))
+def test_output_below_a_file_is_one_line_exit_3(case, tmp_path, capsys, state_json):
+    blocker = tmp_path / "blocker"
+    blocker.write_text("a file, not a folder\n")
+    argv = _fill(FILE_AS_FOLDER[case], tmp_path, blocker / "sub" / "out.json", state_json)
+    before = _tree(tmp_path)
+    run(capsys, argv, 3, str(blocker))
+    assert _tree(tmp_path) == before
+    _no_temp_files(tmp_path)
+
+
+@pytest.mark.skipif(hasattr(os, "geteuid") and os.geteuid() == 0, reason="root writes into read-only folders")
+@pytest.mark.parametrize("case", ["sim tuberack", "record", "collect random-state", "collect rearrange", "info --out",
+                                  "calibrate points --out", "types backup"])
+def test_read_only_output_location_is_one_line_exit_3(case, tmp_path, capsys, state_json):
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    argv = _fill(FILE_AS_FOLDER[case], tmp_path, ro / "out.json", state_json)
+    ro.chmod(0o555)
+    try:
+        run(capsys, argv, 3, "cannot write")
+        assert list(ro.iterdir()) == []
+    finally:
+        ro.chmod(0o755)
+
+
+@pytest.mark.parametrize("case", list(FILE_AS_FOLDER))
+def test_read_only_location_is_refused_before_anything_runs(case, tmp_path, capsys, state_json, monkeypatch):
+    """What the skipped test above checks, for root too: os.access says the folder is read-only."""
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    argv = _fill(FILE_AS_FOLDER[case], tmp_path, ro / "sub" / "out.json", state_json)
+    real_access = os.access
+    monkeypatch.setattr(os, "access", lambda p, mode, **k: False if Path(p) == ro and mode & os.W_OK
+                        else real_access(p, mode, **k))
+    before = _tree(tmp_path)
+    run(capsys, argv, 3, "cannot write", "read-only")
+    assert _tree(tmp_path) == before
+
+
+def test_a_write_failing_midway_leaves_neither_a_temp_file_nor_a_changed_target(tmp_path, capsys, monkeypatch):
+    """Read-only as root, a full disk: the rename never happens, the temp file goes, the old result stays."""
+    import cellsight.core.files as files
+
+    p = _frame(tmp_path, _cam())
+    out = tmp_path / "summary.json"
+    out.write_text("old result\n")
+    before = _tree(tmp_path)
+
+    def no_space(*a, **k):
+        raise OSError(28, "No space left on device")
+
+    monkeypatch.setattr(files.os, "replace", no_space)
+    run(capsys, ["info", p, "--out", out], 3, str(out), "cannot write", "No space left")
+    assert _tree(tmp_path) == before
+    _no_temp_files(tmp_path)
+
+
+def test_outputs_are_written_by_rename_with_the_usual_mode(tmp_path, capsys):
+    p = _frame(tmp_path, _cam())
+    out = tmp_path / "new" / "summary.json"
+    run(capsys, ["info", p, "--out", out], 0)
+    assert json.loads(out.read_text())["width"] == 32
+    mask = os.umask(0o022)
+    os.umask(mask)
+    assert out.stat().st_mode & 0o777 == 0o666 & ~mask
+    _no_temp_files(tmp_path)
+
+
+@pytest.mark.parametrize("argv", [
+    ["info", "FRAME", "--out", "DIR"],
+    ["calibrate", "points", "PAIRS", "--out", "DIR"],
+    ["collect", "random-state", "--out", "DIR"],
+    ["types", "backup", "DIR", "--library", "LIB"],
+])
+def test_an_output_file_that_is_an_existing_folder_is_refused(argv, tmp_path, capsys):
+    d = tmp_path / "existing"
+    d.mkdir()
+    (d / "keep.txt").write_text("keep\n")
+    argv = [d if a == "DIR" else a for a in _fill(argv, tmp_path, d)]
+    before = _tree(tmp_path)
+    run(capsys, argv, 2, str(d), "folder")
+    assert _tree(tmp_path) == before
+
+
+def test_an_output_folder_equal_to_an_input_is_refused(tmp_path, capsys, state_json):
+    before = _tree(tmp_path)
+    run(capsys, ["collect", "rearrange", "--initial", state_json, "--steps", "1", "--out", state_json], 2,
+        "overwrite the input")
+    run(capsys, ["record", "--camera", "sim", "--initial", state_json, "--out", state_json], 2, "overwrite the input")
+    assert _tree(tmp_path) == before
+
+
+def test_export_into_its_own_source_is_refused(tmp_path, capsys):
+    src = _sim_scan(tmp_path)
+    frame = src / "scene_00000" / "global"
+    before = _tree(tmp_path)
+    for kind in ("coco", "yolo"):
+        run(capsys, ["export", kind, src, "--out", src], 2, "overwrite the input")
+        run(capsys, ["export", kind, src, "--out", frame], 2, "overwrite the input")
+    assert _tree(tmp_path) == before
+
+
+@pytest.mark.parametrize("kind", ["coco", "yolo"])
+def test_export_below_a_file_is_one_line_exit_3(kind, tmp_path, capsys):
+    src = _sim_scan(tmp_path)
+    blocker = tmp_path / "blocker"
+    blocker.write_text("x\n")
+    before = _tree(tmp_path)
+    run(capsys, ["export", kind, src, "--out", blocker / "ds"], 3, str(blocker))
+    run(capsys, ["export", kind, src, "--out", blocker], 3, str(blocker), "not a folder")
+    assert _tree(tmp_path) == before
+    _no_temp_files(tmp_path)
+
+
+def test_collect_resume_over_a_frame_folder_without_gt_json_is_refused_untouched(tmp_path, capsys, state_json):
+    """A frame folder without gt.json (not one this run wrote: frames appear by rename, gt.json inside) used to make
+    the rename fail with "internal error" and leave .000001.tmp behind."""
+    out = tmp_path / "ds"
+    argv = ["-q", "collect", "rearrange", "--initial", state_json, "--seed", "2", "--depth-only", "--out", out]
+    run(capsys, [*argv, "--steps", "1"], 0)
+    (out / "frames" / "000001" / "gt.json").unlink()
+    before = _tree(tmp_path)
+    run(capsys, [*argv, "--steps", "2"], 3, "000001", "without gt.json")
+    assert _tree(tmp_path) == before
+    _no_temp_files(tmp_path)
+
+
+def test_a_failed_frame_write_leaves_no_temp_folder(tmp_path, capsys, state_json, monkeypatch):
+    import cellsight.hw.collect as hc
+
+    def broken(frame, path, extra_meta=None):
+        Path(path).mkdir(parents=True)
+        (Path(path) / "camera.json").write_text("{")
+        raise OSError(28, "No space left on device", str(Path(path) / "rgb.png"))
+
+    monkeypatch.setattr(hc, "save_frame", broken)
+    out = tmp_path / "ds"
+    run(capsys, ["collect", "rearrange", "--initial", state_json, "--steps", "1", "--depth-only", "--out", out], 3,
+        "cannot write", "No space left")
+    _no_temp_files(tmp_path)
+    assert not (out / "frames" / "000000").exists()
+
+
+def test_read_json_accepts_a_bom_and_refuses_deep_nesting(tmp_path, capsys, state_json):
+    bom = tmp_path / "bom.json"
+    bom.write_bytes(b"\xef\xbb\xbf" + state_json.read_bytes())
+    run(capsys, ["record", "--camera", "sim", "--n", "1", "--initial", bom, "--out", tmp_path / "rec"], 0)
+    deep = tmp_path / "deep.json"
+    deep.write_text("[" * 100_000 + "]" * 100_000)
+    before = _tree(tmp_path)
+    run(capsys, ["record", "--camera", "sim", "--initial", deep, "--out", tmp_path / "rec2"], 3, str(deep), "JSON")
+    assert _tree(tmp_path) == before
+
+
+@pytest.mark.parametrize("content", [b"\x89PNG\r\n\x1a\n\x00\xff\xfe" * 30, "xarm: {ip: 1}\n".encode("utf-16")])
+def test_binary_cell_yaml_is_one_line_exit_3(content, tmp_path, capsys, state_json):
+    cell = tmp_path / "cell.yaml"
+    cell.write_bytes(content)
+    before = _tree(tmp_path)
+    run(capsys, ["collect", "rearrange", "--initial", state_json, "--steps", "1", "--cell", cell,
+                 "--out", tmp_path / "ds"], 3, str(cell))
+    assert _tree(tmp_path) == before
+
+
+@pytest.mark.parametrize("argv, fragment", [
+    (["--width", "0"], "--width"),
+    (["--height", "-5"], "--height"),
+    (["--width", "99999"], "--width"),
+    (["--camera", "sim", "--width", "640"], "RealSense"),
+])
+def test_record_sizes_are_checked_not_ignored(argv, fragment, tmp_path, capsys):
+    run(capsys, ["record", *argv, "--out", tmp_path / "rec"], 2, fragment)
+    assert not (tmp_path / "rec").exists()
+
+
+def test_train_masknet_resume_without_a_checkpoint_is_refused(tmp_path, capsys):
+    pytest.importorskip("torch")
+    out = tmp_path / "mn"
+    run(capsys, ["train", "masknet", "--resume", "--pallets", "2", "--val", "1", "--epochs", "1", "--out", out], 3,
+        "checkpoint.pt", "--resume")
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("argv", [
+    ["types", "show", "99999999999999999999"],
+    ["types", "show", "0"],
+    ["types", "name", "99999999999999999999", "x"],
+    ["types", "merge", "1", "99999999999999999999"],
+    ["types", "delete", "-99999999999999999999"],
+])
+def test_type_ids_out_of_range_are_usage_errors(argv, tmp_path, capsys):
+    from cellsight.recognize.library import TypeLibrary
+
+    lib = tmp_path / "lib.sqlite"
+    TypeLibrary(lib).close()
+    before = _tree(tmp_path)
+    run(capsys, [*argv, "--library", lib], 2)
+    assert _tree(tmp_path) == before
+
+
+def test_tuberack_and_depalletize_outputs_are_checked_first(capsys, tmp_path):
+    """scan below a file (exit 3), an overlay or plan that would replace a folder (exit 2); nothing written."""
+    blocker = tmp_path / "afile"
+    blocker.write_text("keep")
+    run(capsys, ["tuberack", "scan", "--sim", "--out", blocker / "scan"], 3, "cannot write")
+    folder = tmp_path / "folder"
+    folder.mkdir()
+    frame = _frame(tmp_path, _cam())
+    run(capsys, ["tuberack", "occupancy", frame, "--overlay", folder], 2, "overlay", "folder")
+    run(capsys, ["depalletize", "plan", frame, "--out", folder], 2, "plan", "folder")
+    run(capsys, ["depalletize", "plan", frame, "--out", tmp_path / "p.json", "--overlay", folder], 2, "overlay")
+    assert blocker.read_text() == "keep" and not any(folder.iterdir()) and not (tmp_path / "p.json").exists()

@@ -56,9 +56,70 @@ def test_screws_on_a_plain_photo(lid_on, tmp_path, capsys):
     rc, o, e = run(capsys, ["disassembly", "screws", str(img), "--out", str(out)])
     assert rc == 0, e
     doc = json.loads(out.read_text())
-    assert all("diameter_mm" not in s for s in doc["screws"])  # no scale -> no sizes in mm
+    # no camera: the scale comes from the drive's outline, and with it the head-size range and sizes in mm
+    assert doc["status"] == "ok" and doc["scale_source"] == "drive_outline" and doc["drive"]["found"]
+    assert 3.0 <= doc["scale_px_per_mm"] <= 3.6  # 1098 px focal length at 0.336 m from the lid
+    assert doc["screws"] and all(3.0 <= s["diameter_mm"] <= 8.0 for s in doc["screws"])
     (p, r, *_), _ = _score(lid_on, doc)
-    assert r >= 0.6  # the default radius range (4-16 px) still covers these heads
+    assert p >= 0.8 and r >= 0.8
+
+
+def test_screws_on_a_photo_without_a_drive(tmp_path, capsys):
+    img = tmp_path / "grey.png"
+    cv2.imwrite(str(img), np.full((300, 400, 3), 128, np.uint8))
+    out = tmp_path / "s.json"
+    rc, o, e = run(capsys, ["disassembly", "screws", str(img), "--out", str(out)])
+    assert rc == 0, e
+    doc = json.loads(out.read_text())
+    assert doc["status"] == "no_drive" and doc["scale_px_per_mm"] is None and not doc["drive"]["found"]
+    assert "no drive outline" in o
+
+
+def _png_header_only(path, width, height):
+    import struct
+    import zlib
+
+    def chunk(kind, data):
+        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
+
+    path.write_bytes(b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0))
+                     + chunk(b"IDAT", zlib.compress(b"\0" * 16)) + chunk(b"IEND", b""))
+    return path
+
+
+@pytest.fixture
+def bad_sources(lid_on, tmp_path):
+    import shutil
+
+    ok, buf = cv2.imencode(".jpg", cv2.imread(str(lid_on / "top" / "rgb.png")))
+    (tmp_path / "trunc.jpg").write_bytes(buf.tobytes()[: len(buf) // 2])
+    cv2.imwrite(str(tmp_path / "one.png"), np.zeros((1, 1, 3), np.uint8))
+    frames = {}
+    for name in ("zero_depth", "absurd_scale"):
+        frames[name] = tmp_path / name
+        shutil.copytree(lid_on / "rgbd", frames[name])
+    d = cv2.imread(str(lid_on / "rgbd" / "depth.png"), cv2.IMREAD_UNCHANGED)
+    cv2.imwrite(str(frames["zero_depth"] / "depth.png"), np.zeros_like(d))
+    cam = json.loads((lid_on / "rgbd" / "camera.json").read_text())
+    (frames["absurd_scale"] / "camera.json").write_text(json.dumps({**cam, "depth_scale": 1000.0}))
+    return {"truncated": tmp_path / "trunc.jpg", "one_pixel": tmp_path / "one.png",
+            "huge": _png_header_only(tmp_path / "huge.png", 10000, 10000), "photo": lid_on / "top" / "rgb.png",
+            **frames}
+
+
+@pytest.mark.parametrize("case, extra, code, msg", [
+    ("truncated", [], 3, "truncated"), ("one_pixel", [], 3, "too small"), ("huge", [], 3, "size limit"),
+    ("zero_depth", [], 3, "every depth pixel is 0"), ("absurd_scale", [], 3, "implausible"),
+    ("photo", ["--distance-m", "-1"], 2, "--distance-m"), ("photo", ["--distance-m", "0"], 2, "--distance-m"),
+    ("photo", ["--distance-m", "nan"], 2, "--distance-m"), ("photo", ["--distance-m", "1e9"], 2, "--distance-m"),
+    ("photo", ["--form-factor", "1.8"], 2, "--form-factor"),
+])
+def test_screws_hostile_input(bad_sources, tmp_path, capsys, case, extra, code, msg):
+    out = tmp_path / "x.json"
+    rc, o, e = run(capsys, ["disassembly", "screws", str(bad_sources[case]), "--out", str(out), *extra])
+    lines = [ln for ln in (o + e).splitlines() if ln.startswith("error:")]
+    assert rc == code and len(lines) == 1 and msg in lines[0] and "Traceback" not in o + e, o + e
+    assert not out.exists()
 
 
 @pytest.mark.parametrize("argv, code, msg", [

@@ -137,11 +137,100 @@ def test_missing_frame_folder_exits_3(tmp_path, capsys):
     assert rc == 3 and len(lines) == 1 and "nowhere" in lines[0], out + err
 
 
-def test_no_rack_frame_exits_0(table_frame, tmp_path, capsys):
+def test_no_rack_frame_exits_3(table_frame, tmp_path, capsys):
     r, o = tmp_path / "r.json", tmp_path / "o.png"
     rc, out, err = run(capsys, [str(table_frame), "--out", str(r), "--overlay", str(o)])
-    assert rc == 0, out + err
-    assert "no_rack" in out and not error_lines(out, err)
+    assert rc == 3, out + err  # a result that cannot be trusted is not a success (issue 23)
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("no_rack: "), out + err
     data = json.loads(r.read_text())
     assert data["status"] == "no_rack" and not any(map(any, data["occupancy"]))
     assert o.is_file()
+
+
+# ------------------------------------------------------------------------------------- other racks (issue 23)
+
+
+@pytest.fixture(scope="module")
+def scan_2x4(tmp_path_factory) -> Path:
+    """A 2 x 4 rack (the shipped rack_2x4.yaml) with 5 tubes; the scan folder holds its rack.yaml."""
+    from cellsight.core.rack import RackModel
+    from cellsight.sim.scenes.tuberack import TubeRackConfig
+
+    return write_tuberack_scan(tmp_path_factory.mktemp("cli_2x4") / "scan", 4242, 3, TubeRackConfig(tubes=(5, 5)),
+                               RackModel.standard("rack_2x4"))
+
+
+@pytest.mark.parametrize("method", ["geometric", "learned"])
+def test_occupancy_on_a_2x4_rack(scan_2x4, tmp_path, capsys, method):
+    gt = json.loads((scan_2x4 / "gt.json").read_text())
+    r = tmp_path / "r.json"
+    rc, out, err = run(capsys, [str(scan_2x4 / "global"), "--method", method, "--out", str(r)])
+    assert rc == 0, out + err
+    d = json.loads(r.read_text())
+    assert d["status"] == "ok" and (d["rows"], d["cols"]) == (2, 4) and len(d["slots"]) == 8
+    assert d["occupancy"] == gt["occupancy"] and "5/8 slots occupied" in " ".join(out.split())
+
+
+def test_whole_frame_method_on_a_2x4_rack_is_a_usage_error(scan_2x4, tmp_path, capsys):
+    r = tmp_path / "r.json"
+    rc, out, err = run(capsys, [str(scan_2x4 / "global"), "--rack", str(scan_2x4 / "rack.yaml"), "--method", "frame",
+                                "--out", str(r)])
+    lines = [ln for ln in (out + err).splitlines() if ln.strip()]
+    assert rc == 2 and len(lines) == 1 and lines[0].startswith("error:"), out + err
+    assert "2 x 4" in lines[0] and "5 x 10" in lines[0]
+    assert not r.exists()
+
+
+def test_whole_frame_method_runs_on_the_5x10_rack(scan, tmp_path, capsys):
+    r = tmp_path / "r.json"
+    rc, out, err = run(capsys, [str(scan / "global"), "--method", "frame", "--out", str(r)])
+    d = json.loads(r.read_text())
+    assert rc == 0 and d["status"] == "ok" and d["method"] == "frame", out + err
+    assert len(d["rack_pose_camera"]) == 4  # localised first, so a frame without a rack is no_rack
+
+
+def test_whole_frame_method_without_a_rack_is_no_rack(table_frame, tmp_path, capsys):
+    r = tmp_path / "r.json"
+    rc, out, err = run(capsys, [str(table_frame), "--method", "frame", "--out", str(r)])
+    d = json.loads(r.read_text())
+    assert rc == 3 and d["status"] == "no_rack" and not any(map(any, d["occupancy"])), out + err
+
+
+# ------------------------------------------------------------------ analyze: honest status, no library writes
+
+
+@pytest.fixture(scope="module")
+def no_rack_scan(scan, table_frame, tmp_path_factory) -> Path:
+    """A scan folder whose global view shows only the table (and the scan's rack.yaml)."""
+    root = tmp_path_factory.mktemp("cli_norack") / "scan"
+    shutil.copytree(table_frame, root / "global")
+    shutil.copy(scan / "rack.yaml", root / "rack.yaml")
+    return root
+
+
+def analyze(capsys, argv: list[str]) -> tuple[int, str, str]:
+    rc = main(["tuberack", "analyze", *argv])
+    cap = capsys.readouterr()
+    assert "Traceback" not in cap.out + cap.err
+    return rc, cap.out, cap.err
+
+
+def test_analyze_without_a_rack_fails_and_creates_no_library(no_rack_scan, tmp_path, capsys):
+    lib, r = tmp_path / "lib" / "types.sqlite", tmp_path / "r.json"
+    rc, out, err = analyze(capsys, [str(no_rack_scan), "--library", str(lib), "--out", str(r)])
+    assert rc == 3, out + err
+    assert json.loads(r.read_text())["status"] == "no_rack"
+    lines = [ln for ln in err.splitlines() if ln.strip()]
+    assert len(lines) == 1 and lines[0].startswith("no_rack: ")
+    assert not lib.exists() and not lib.parent.exists()
+
+
+def test_analyze_without_a_rack_leaves_an_existing_library_as_it_was(scan, no_rack_scan, tmp_path, capsys):
+    lib = tmp_path / "types.sqlite"
+    rc, out, err = analyze(capsys, [str(scan / "global"), "--library", str(lib)])
+    assert rc == 0 and lib.is_file(), out + err  # a real library: the types of a good scan
+    before = {p.name: p.read_bytes() for p in tmp_path.iterdir()}
+    rc, out, err = analyze(capsys, [str(no_rack_scan), "--library", str(lib)])
+    assert rc == 3, out + err
+    assert {p.name: p.read_bytes() for p in tmp_path.iterdir()} == before

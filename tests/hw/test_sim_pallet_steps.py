@@ -6,6 +6,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import pytest
 
 from cellsight.hw.sim_pallet import LoopConfig, choose_pick, count_failure, loop_plan_config, part_under, target_parts
 from cellsight.sim.scenes.pallet import PalletConfig, make_pallet_scene
@@ -30,9 +31,25 @@ def test_target_parts_of_an_empty_pallet():
 
 def test_loop_plan_config_knows_the_product():
     ps = make_pallet_scene(7300, 0, PalletConfig(layers=(1, 1), top_remaining=(1, 1), image_scale=0.5))
-    g = loop_plan_config(LoopConfig(), ps).grasp
+    g = loop_plan_config(LoopConfig(mode="oracle"), ps).grasp  # oracle: the simulated shaft itself
     assert g.part_length_m == ps.spec.length_m and g.radius_m == ps.spec.radius_m
-    assert loop_plan_config(LoopConfig(know_length=False), ps).grasp.part_length_m is None
+    assert loop_plan_config(LoopConfig(mode="oracle", know_length=False), ps).grasp.part_length_m is None
+    real = loop_plan_config(LoopConfig(), ps)  # realistic: the product.yaml a line would write
+    assert real.product.length_mm == (round(ps.spec.length_m * 1000),) * 2 and real.product.diameter_mm == (42, 45)
+    assert real.grasp.part_length_m == round(ps.spec.length_m * 1000) / 1000
+    assert real.grasp.radius_m == pytest.approx(0.02175) != ps.spec.radius_m
+
+
+def test_simulated_calibration_error_is_measured_not_assumed():
+    from cellsight.hw.sim_pallet import simulate_calibration
+    from cellsight.sim.sensors import get_sensor
+
+    ps = make_pallet_scene(7300, 0, PalletConfig(layers=(1, 1), top_remaining=(1, 1), image_scale=0.5))
+    T_err, rep = simulate_calibration(ps, get_sensor("fm811_table2"), 12, 0)
+    assert rep["pairs"] == 12 and 1.0 < rep["residual_mean_mm"] < 6.0  # Table 2: 3.29 mm Z error at 0.8 m
+    assert 0.1 < rep["error_at_top_layer_mm"] < 5.0 and not np.allclose(T_err, np.eye(4))
+    T_same, _ = simulate_calibration(ps, get_sensor("fm811_table2"), 12, 0)
+    assert np.array_equal(T_same, T_err)  # seeded
 
 
 @dataclass

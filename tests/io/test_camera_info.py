@@ -114,3 +114,23 @@ def test_load_non_utf8_file(tmp_path):
     (tmp_path / "bin.json").write_bytes(b"\xff\xfe\x00\x01")
     with pytest.raises(ConfigError):
         load_intrinsics(tmp_path / "bin.json")
+
+
+@pytest.mark.parametrize("field, value", [("width", 640.7), ("width", True), ("height", "480"), ("fx", True),
+                                          ("ppx", float("nan")), ("fy", "601"), ("coeffs", [0, "x", 0, 0, 0]),
+                                          ("coeffs", 5)])
+def test_realsense_numbers_are_read_strictly(field, value, tmp_path):
+    """``width: 640.7`` used to become 640 and ``true`` 1; now each is refused, naming the file and the field."""
+    rs = {"width": 640, "height": 480, "ppx": 319.5, "ppy": 239.5, "fx": 600.0, "fy": 601.0, "model": "none",
+          "coeffs": [0, 0, 0, 0, 0], field: value}
+    p = tmp_path / "rs.json"
+    p.write_text(json.dumps(rs))
+    with pytest.raises(ConfigError, match=f"rs.json: .*{field}"):
+        load_intrinsics(p)
+    assert load_intrinsics_ok(tmp_path) == K0
+
+
+def load_intrinsics_ok(tmp_path):
+    rs = {"width": 640.0, "height": 480, "ppx": 319.5, "ppy": 239.5, "fx": 600, "fy": 601.0, "coeffs": [0] * 5}
+    (tmp_path / "ok.json").write_text(json.dumps(rs))
+    return load_intrinsics(tmp_path / "ok.json")

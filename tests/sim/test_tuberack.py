@@ -387,3 +387,18 @@ def test_ground_truth_is_only_in_gt_json(local_scan):
     for meta in sorted(local_scan.glob("**/meta.json")):
         keys = set(json.loads(meta.read_text()))
         assert not keys & {"cap_center_px", "cap_visible", "T_world_camera"}, meta
+
+
+@pytest.mark.parametrize("name", ["rack_2x4", "rack_4x6", "rack_8x12"])
+def test_shipped_racks_of_other_grids(name):
+    """The default 10..50 tubes are capped at the rack's slots (a 2 x 4 rack holds at most 8); ground truth has the
+    rack's grid and every tube stands in a slot of it."""
+    rack = RackModel.standard(name)
+    trs = make_tuberack_scene(5, 0, TubeRackConfig(), rack)
+    n = rack.rows * rack.cols
+    assert min(10, n) <= len(trs.tubes) <= n
+    gt = trs.ground_truth()
+    assert (gt["rows"], gt["cols"]) == rack.shape and np.array(gt["occupancy"]).shape == rack.shape
+    assert np.array(gt["occupancy"]).sum() == len(trs.tubes)
+    for t in trs.tubes:  # the tube's bottom lies inside its own slot's well
+        assert np.linalg.norm(t.T_rack_tube[:2, 3] - rack.slot_xy(t.row, t.col)) < rack.slot_diameter_mm / 2000

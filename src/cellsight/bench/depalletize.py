@@ -64,7 +64,7 @@ def evaluate_frames(ps: Any, plan_config: Any) -> dict[str, Any]:
 
 def run(pallets: int = 10, layers: int | None = 2, lengths: tuple[str, ...] = ("short", "medium", "long"),
         seed: int = EVAL_SEED, out_dir: str | Path | None = None, progress: Any = None,
-        image_scale: float = 1.0) -> dict[str, Any]:
+        image_scale: float = 1.0, mode: str = "realistic") -> dict[str, Any]:
     from cellsight.bench.sim import cpu_name
     from cellsight.calib.report import residual_plot
     from cellsight.cells.depalletize.grasp import GraspConfig
@@ -90,7 +90,7 @@ def run(pallets: int = 10, layers: int | None = 2, lengths: tuple[str, ...] = ("
                                                                   radius_m=ps.spec.radius_m)))
             for k, v in ev.items():
                 seg[k] = seg[k] + v
-            run_ = run_pallet(ps, LoopConfig(layers_to_clear=layers), pallet=len(runs[lc]))
+            run_ = run_pallet(ps, LoopConfig(layers_to_clear=layers, mode=mode), pallet=len(runs[lc]))
             for r in run_.records:
                 r["length_class"] = lc
                 if log:
@@ -113,8 +113,12 @@ def run(pallets: int = 10, layers: int | None = 2, lengths: tuple[str, ...] = ("
         "plan_ms": {"median": round(float(np.median(plan_ms)), 1), "p95": round(float(np.percentile(plan_ms, 95)), 1),
                     "frames": len(plan_ms), "loop_median": total["plan_ms_median"]},
         "paper": PAPER, "targets": TARGETS,
+        # realistic: the calibrated hand-eye, product.yaml, lift from depth, Table 2 noise in the loop (the
+        # segmentation rows score the frames as rendered, datasheet noise); oracle: the simulator's truths
+        "mode": mode, "handeye_error_at_top_layer_mm": total.get("handeye_error_at_top_layer_mm"),
         "protocol": {"pallets_per_length": pallets, "layers_cleared": layers, "lengths": list(lengths),
-                     "image_scale": image_scale, "sensor": "fm811"},
+                     "image_scale": image_scale, "sensor": "fm811_table2 (loop), fm811 (segmentation rows)"
+                     if mode == "realistic" else "fm811"},
         "eval_seed": seed, "machine": {"cpu": cpu_name()}, "date": time.strftime("%Y-%m-%d"),
         "wall_s": round(time.perf_counter() - t_start, 1),
     }

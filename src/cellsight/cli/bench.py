@@ -6,9 +6,15 @@ from pathlib import Path
 
 import typer
 
-from cellsight.cli.common import say, write_json
+from cellsight.cli.common import check_outputs, say, write_json
 
 app = typer.Typer(help="Benchmarks (see BENCHMARKS.md).", no_args_is_help=True)
+
+
+def _summary(out: Path) -> Path:
+    """OUT/summary.json, checked before the bench runs (a read-only or file-as-folder --out fails first)."""
+    check_outputs({"summary JSON": out / "summary.json"}, folders={"output folder": out})
+    return out / "summary.json"
 
 
 @app.command("sim")
@@ -22,8 +28,9 @@ def sim(
     """Simulator speed: 640x480 global view of a full 5x10 rack (RGB + depth + labels)."""
     from cellsight.bench.sim import bench_sim
 
+    summary = _summary(out)
     s = bench_sim(frames=min(frames, 5) if quick else frames, runs=runs, sensor=sensor)
-    write_json(s, out / "summary.json")
+    write_json(s, summary)
     say(f"sim bench on {s['machine']['cpu']} ({s['machine']['cores']} cores), {s['triangles']} triangles, "
         f"{s['resolution'][0]}x{s['resolution'][1]}, sensor {s['sensor']}:")
     for name, m in s["modes"].items():
@@ -44,8 +51,9 @@ def tuberack_occupancy(
     from cellsight.bench.tuberack_occupancy import run
     from cellsight.cli.common import progress
 
+    summary = _summary(out)
     s = run(2 if quick else n, sensor, (width, 480), progress=progress)
-    write_json(s, out / "summary.json")
+    write_json(s, summary)
     for m, ms in s["methods"].items():
         if not ms["available"]:
             say(f"{m}: not available ({next(iter(ms['conditions'].values()))['status']})")
@@ -70,8 +78,9 @@ def calibration(
     from cellsight.bench.calibration import run
     from cellsight.cli.common import progress
 
+    summary = _summary(out)
     s = run(30 if quick else trials, progress=progress)
-    write_json(s, out / "summary.json")
+    write_json(s, summary)
     say("sigma  pairs outl  method          rot(deg)  trans(mm)  check RMS (mm)")
     for r in s["rows"]:
         say(f"{r['sigma_mm']:5.1f} {r['pairs']:6d} {r['outliers']:4.0%}  {r['method']:14s}  {r['rot_deg_median']:8.3f}"
@@ -101,8 +110,9 @@ def tuberack_extraction(
     from cellsight.bench.tuberack_extraction import run
     from cellsight.cli.common import progress
 
+    summary = _summary(out)
     s = run(1 if quick else n, progress=progress)
-    write_json(s, out / "summary.json")
+    write_json(s, summary)
     say("tubes planner  views  motion (s)  success  false caps  extraction ms/tube")
     for r in s["rows"]:
         say(f"{r['tubes']:5d} {r['planner']:8s} {r['views_mean']:5.1f} {r['motion_s_mean']:9.2f}  "
@@ -122,8 +132,9 @@ def tuberack_types(
     from cellsight.bench.tuberack_types import EVAL_SEED, run
     from cellsight.cli.common import progress
 
+    summary = _summary(out)
     s = run(1 if quick else reps, progress=progress, seed=EVAL_SEED if seed is None else seed)
-    write_json(s, out / "summary.json")
+    write_json(s, summary)
     say("known types  tubes  matching  new-type   (paper, 4 known: matching 86.7 %, new-type 58.8 %)")
     for r in s["rows"]:
         say(f"{r['known_types']:11d} {r['tubes']:6d}  {r['matching_accuracy']:8.3f}  {r['new_type_accuracy']:8.3f}")
@@ -143,8 +154,9 @@ def occupancy_finetune(
     from cellsight.cli.train import _need_torch
 
     _need_torch()
+    summary = _summary(out)
     s = run(out, quick, progress=progress, log=say)
-    write_json(s, out / "summary.json")
+    write_json(s, summary)
     say(f"shipped slot model, training setting: {s['train_setting_slot_accuracy']:.4f} per slot")
     if s["frame_model_sim_only_slot_accuracy"] is not None:
         say(f"paper-design whole-frame model (sim only), shifted held-out: "

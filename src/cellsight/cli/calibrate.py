@@ -6,7 +6,7 @@ from pathlib import Path
 
 import typer
 
-from cellsight.cli.common import check_outputs, say, write_json, write_png
+from cellsight.cli.common import check_outputs, say, write_json, write_png, write_text
 
 app = typer.Typer(help="Camera-to-robot calibration.", no_args_is_help=True)
 
@@ -63,7 +63,7 @@ def handeye(
     from cellsight.core.frame import load_frame
 
     png, yaml_path = out.with_suffix(".png"), out.with_name(out.stem + "_easy_handeye.yaml")
-    check_outputs({"result JSON": out, "residual plot": png, "easy_handeye YAML": yaml_path}, [poses, board])
+    check_outputs({"result JSON": out, "residual plot": png, "easy_handeye YAML": yaml_path}, [poses, board, frames])
     spec = CharucoSpec.from_yaml(board)
     robot = load_poses(poses)
     if not frames.is_dir():
@@ -88,10 +88,7 @@ def handeye(
     data["view_residuals_mm"] = np.round(per_view, 4).tolist()
     write_json(data, out)
     write_png(png, residual_plot(per_view, f"{mode} {res.method}: board-pose spread"))
-    try:
-        yaml_path.write_text(res.easy_handeye_yaml())
-    except OSError as e:
-        raise InputError(f"{yaml_path}: cannot write ({e.strerror})") from None
+    write_text(yaml_path, res.easy_handeye_yaml())
     say(f"{mode}: {len(A)} poses used" + (f", board not found in {', '.join(skipped)}" if skipped else ""))
     for name, r in res.methods.items():
         mark = "*" if name == res.method else " "

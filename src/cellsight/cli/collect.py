@@ -2,12 +2,11 @@
 
 from __future__ import annotations
 
-import json
 from pathlib import Path
 
 import typer
 
-from cellsight.cli.common import say
+from cellsight.cli.common import check_outputs, output_dir, output_errors, say, write_json, write_text
 
 app = typer.Typer(help="Collect labelled data with a robot cell (simulated or real; see docs/hardware.md).",
                   no_args_is_help=True)
@@ -37,6 +36,7 @@ def rearrange(
     from cellsight.hw.collect import Journal, collect_rearrange, replay
     from cellsight.hw.state import load_state
 
+    check_outputs({}, [initial, rack, cell], {"dataset folder": out})
     model = _rack(rack)
     state0 = load_state(initial, model)
     cfg = CellConfig.from_yaml(cell)
@@ -61,7 +61,8 @@ def rearrange(
     if camera == "sim":
         settings.update(sim_setting=sim_setting, depth_only=depth_only)
     try:
-        res = collect_rearrange(c.camera, c.arm, model, state0, steps, out, seed, c.capture_pose, settings, say)
+        with output_errors(out):
+            res = collect_rearrange(c.camera, c.arm, model, state0, steps, out, seed, c.capture_pose, settings, say)
     finally:
         c.close()
     mean = sum(res.motion_s) / len(res.motion_s) if res.motion_s else 0.0
@@ -78,11 +79,12 @@ def random_state_cmd(
     types: str | None = typer.Option(None, "--types", help="Comma-separated tube type names to draw from."),
 ) -> None:
     """Write a random initial state (for simulation, or as a layout to set up by hand)."""
-    from cellsight.hw.state import random_state, save_state
+    from cellsight.hw.state import random_state
 
+    check_outputs({"state JSON": out}, [rack])
     model = _rack(rack)
     s = random_state(model, tubes, seed, [t.strip() for t in types.split(",")] if types else None)
-    save_state(s, out, model.name)
+    write_json(s.to_json(model.name), out)  # what hw.state.save_state writes, atomically
     say(f"wrote {out}: {tubes} tubes in a {model.rows}x{model.cols} rack")
 
 
@@ -92,8 +94,9 @@ def record(
     n: int = typer.Option(1, "--n", min=1, help="Frames to record."),
     interval: float = typer.Option(0.0, "--interval", min=0.0, help="Seconds between frames."),
     serial: str | None = typer.Option(None, "--serial", help="RealSense serial (default: the first device)."),
-    width: int = typer.Option(848, "--width"),
-    height: int = typer.Option(480, "--height"),
+    width: int | None = typer.Option(None, "--width", min=1, max=16384, help="RealSense stream width (default 848)."),
+    height: int | None = typer.Option(None, "--height", min=1, max=16384, help="RealSense stream height (default "
+                                      "480)."),
     preset: str = typer.Option("High Accuracy", "--preset", help="RealSense visual preset name."),
     rack: Path | None = typer.Option(None, "--rack", help="Simulation: rack.yaml."),
     initial: Path | None = typer.Option(None, "--initial", help="Simulation: state.json (default: random)."),
@@ -103,33 +106,42 @@ def record(
     """Record frame folders from a camera; every analysis command reads them as it reads simulated ones."""
     import time
 
+    import yaml
+
     from cellsight.core.errors import UsageError
+    from cellsight.core.files import write_folder_atomic
     from cellsight.core.frame import save_frame
 
+    if camera not in ("realsense", "sim"):
+        raise UsageError(f"unknown camera {camera!r}; choose realsense or sim")
+    if camera == "sim" and (width is not None or height is not None):
+        raise UsageError("--width and --height set the RealSense stream; the simulated camera renders at its own size")
+    check_outputs({}, [rack, initial], {"recording folder": out})
     if camera == "realsense":
         from cellsight.hw.realsense import RealSenseCamera
 
-        cam = RealSenseCamera(serial, width, height, preset=preset or None)
-    elif camera == "sim":
+        cam = RealSenseCamera(serial, width or 848, height or 480, preset=preset or None)
+    else:
         from cellsight.hw.sim import SimCamera, SimRackWorld
         from cellsight.hw.state import load_state, random_state
 
         model = _rack(rack)
         st = load_state(initial, model) if initial else random_state(model, model.rows * model.cols // 2, seed)
         cam = SimCamera(SimRackWorld(model, st, seed, sim_setting))  # type: ignore[assignment]
-        out.mkdir(parents=True, exist_ok=True)
-        model.to_yaml(out / "rack.yaml")
-    else:
-        raise UsageError(f"unknown camera {camera!r}; choose realsense or sim")
     try:
+        output_dir(out)
+        if camera == "sim":
+            write_text(out / "rack.yaml", yaml.safe_dump(model.to_dict(), sort_keys=False))  # as RackModel.to_yaml
         for i in range(n):
             if i and interval:
                 time.sleep(interval)
-            p = save_frame(cam.capture(), out / f"{i:06d}")
+            frame = cam.capture()
+            with output_errors(out):
+                p = write_folder_atomic(out / f"{i:06d}", lambda tmp: save_frame(frame, tmp))  # noqa: B023
             say(f"wrote {p}")
     finally:
         cam.close()
-    (out / "record.json").write_text(json.dumps({"camera": camera, "frames": n}, indent=1) + "\n")
+    write_json({"camera": camera, "frames": n}, out / "record.json")
 
 
 def register(root: typer.Typer) -> None:

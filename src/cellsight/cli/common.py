@@ -1,9 +1,11 @@
-"""Helpers shared by CLI commands: console output, JSON results, progress bars."""
+"""Helpers shared by CLI commands: console output, outputs written atomically and checked first, progress bars."""
 
 from __future__ import annotations
 
 import json
-from collections.abc import Callable, Iterable, Iterator
+import os
+from collections.abc import Callable, Iterable, Iterator, Sequence
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, TypeVar
 
@@ -12,6 +14,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from cellsight.cli import state
 from cellsight.core.errors import InputError, UsageError
+from cellsight.core.files import write_atomic
 
 T = TypeVar("T")
 console = Console(highlight=False, soft_wrap=True)
@@ -23,49 +26,125 @@ def say(msg: str) -> None:
         console.print(msg)
 
 
-def write_json(data: Any, path: str | Path | None) -> None:
-    """Write a result as JSON (``--out FILE.json``)."""
-    if path is None:
-        return
-    p = Path(path)
+def _cannot(path: Path | str, e: OSError) -> InputError:
+    return InputError(f"{path}: cannot write ({e.strerror or e.__class__.__name__})")
+
+
+def _parent(p: Path) -> None:
+    if p.is_dir():
+        raise UsageError(f"{p}: is a folder; give a file name")
     try:
         p.parent.mkdir(parents=True, exist_ok=True)
-        p.write_text(json.dumps(data, indent=1) + "\n")
     except OSError as e:
-        raise InputError(f"{p}: cannot write ({e.strerror})") from None
+        raise _cannot(p, e) from None
 
 
-def check_outputs(outputs: dict[str, Path | None], inputs: Iterable[Path | None] = ()) -> None:
-    """UsageError when two outputs of one command are the same file, or an output is one of its inputs: the second
-    write would replace the first's content (``--out T.png`` beside a residual plot T.png), or the input itself.
-    ``outputs`` maps what is written (for the message) to where."""
-    def key(p: Path) -> Path:
-        return p.expanduser().resolve()
+def write_bytes(path: str | Path, data: bytes | str) -> Path:
+    """Write an output file atomically (temp file in its folder, renamed over it); UsageError when ``path`` is a
+    folder, InputError when it cannot be written (read-only, a file where a folder should be). No temp file stays."""
+    p = Path(path)
+    _parent(p)
+    try:
+        return write_atomic(p, data)
+    except OSError as e:
+        raise _cannot(p, e) from None
 
+
+def write_text(path: str | Path, text: str) -> Path:
+    """A text output (UTF-8), written as ``write_bytes`` writes."""
+    return write_bytes(path, text)
+
+
+def write_json(data: Any, path: str | Path | None) -> None:
+    """Write a result as JSON (``--out FILE.json``), atomically; nothing when ``path`` is None."""
+    if path is not None:
+        write_bytes(path, json.dumps(data, indent=1) + "\n")
+
+
+def write_png(path: str | Path, img: Any, params: Sequence[int] = ()) -> Path:
+    """Write an image (BGR, as OpenCV draws it) as ``cv2.imwrite`` would (same bytes), atomically."""
+    import cv2
+
+    p = Path(path)
+    try:
+        ok, buf = cv2.imencode(p.suffix or ".png", img, list(params))
+    except cv2.error:
+        ok = False
+    if not ok:
+        raise InputError(f"{p}: could not encode the image")
+    return write_bytes(p, buf.tobytes())
+
+
+def _key(p: Path) -> Path:
+    return p.expanduser().resolve()
+
+
+def _check_location(path: Path) -> None:
+    """InputError (exit 3) when ``path``'s nearest existing ancestor is a file or not writable."""
+    a = path.expanduser().absolute().parent
+    while not a.exists() and a != a.parent:
+        a = a.parent
+    if not a.is_dir():
+        raise InputError(f"{path}: cannot write ({a} is a file, not a folder)")
+    if not os.access(a, os.W_OK | os.X_OK):
+        raise InputError(f"{path}: cannot write ({a} is read-only)")
+
+
+def check_outputs(outputs: dict[str, Path | None], inputs: Iterable[Path | None] = (),
+                  folders: dict[str, Path | None] | None = None) -> None:
+    """Before anything is written: UsageError (exit 2) when two outputs of one command are the same path, an output
+    is one of its inputs (``--out T.png`` beside a residual plot T.png, or the input itself), or an output file is
+    an existing folder; InputError (exit 3) when an output's location cannot be written (read-only, a file where a
+    folder should be). ``outputs`` maps what is written (for the message) to where; ``folders`` likewise for
+    output folders (an existing folder is fine there, a file is not)."""
     seen: dict[Path, str] = {}
-    ins = {key(p): p for p in inputs if p is not None}
-    for what, path in outputs.items():
+    ins = {_key(p): p for p in inputs if p is not None}
+    everything = [(w, p, False) for w, p in outputs.items()] + [(w, p, True) for w, p in (folders or {}).items()]
+    for what, path, is_folder in everything:
         if path is None:
             continue
-        k = key(path)
+        k = _key(path)
         if k in ins:
             raise UsageError(f"{path}: the {what} would overwrite the input {ins[k]}; choose another output path")
         if k in seen:
             raise UsageError(f"{path}: both the {seen[k]} and the {what} would be written there; "
                              "choose another output path")
         seen[k] = what
+        if not is_folder and path.is_dir():
+            raise UsageError(f"{path}: the {what} would replace a folder; give a file name")
+    for _, path, is_folder in everything:
+        if path is None:
+            continue
+        if is_folder and path.exists() and not path.is_dir():
+            raise InputError(f"{path}: exists and is not a folder")
+        _check_location(path / "x" if is_folder and path.is_dir() else path)
 
 
-def write_png(path: Path, img: Any) -> None:
-    """Write an image (BGR, as OpenCV draws it); InputError when it cannot be written."""
-    import cv2
-
+def output_dir(path: Path, what: str = "output folder", inputs: Iterable[Path | None] = ()) -> Path:
+    """``check_outputs`` for one output folder, then create it (InputError when that fails)."""
+    check_outputs({}, inputs, {what: path})
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
+        path.mkdir(parents=True, exist_ok=True)
     except OSError as e:
-        raise InputError(f"{path}: cannot write ({e.strerror})") from None
-    if not cv2.imwrite(str(path), img):
-        raise InputError(f"{path}: could not write PNG")
+        raise _cannot(path, e) from None
+    return path
+
+
+@contextmanager
+def output_errors(*outputs: Path | None) -> Iterator[None]:
+    """OSError escaping the library while it writes (a read-only folder, a full disk, a file where a folder should
+    be) becomes a one-line InputError naming the path, "cannot write" when it lies under one of ``outputs``."""
+    try:
+        yield
+    except BrokenPipeError:  # stdout closed: main reports that itself
+        raise
+    except OSError as e:
+        name = e.filename if e.filename is not None else next((p for p in outputs if p is not None), "output")
+        k = _key(Path(name))
+        under = any(p is not None and (k == _key(p) or _key(p) in k.parents) for p in outputs)
+        if under:
+            raise _cannot(name, e) from None
+        raise InputError(f"{name}: {e.strerror or e.__class__.__name__}") from None
 
 
 def progress(items: Iterable[T], total: int, description: str) -> Iterator[T]:

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import typer
 
-from cellsight.cli.common import progress, say, write_json
+from cellsight.cli.common import check_outputs, output_dir, progress, say, write_json, write_png
 
 app = typer.Typer(help="Depalletizing camshafts: plan grasps, run the pick-and-place loop.", no_args_is_help=True)
 
@@ -45,13 +45,12 @@ def plan(
 
     Every candidate is checked in 3-D against the product (cylinder fit: radius, length, straightness, tilt); a
     frame without the product in view gives status no_parts and an empty pick order (exit 0)."""
-    import cv2
-
     from cellsight.cells.depalletize import GraspConfig, PlanConfig, load_handeye, plan_frame
     from cellsight.cells.depalletize.product import load_product
-    from cellsight.core.errors import InputError
     from cellsight.core.frame import load_frame
 
+    check_outputs({"plan": out, "overlay": overlay}, [frame_dir, handeye,
+                                                      Path(product) if product is not None else None])
     prod = load_product(product)
     T = load_handeye(handeye) if handeye is not None else None
     frame = load_frame(frame_dir)
@@ -68,9 +67,7 @@ def plan(
     if overlay is not None:
         from cellsight.cells.depalletize.overlay import draw_plan
 
-        overlay.parent.mkdir(parents=True, exist_ok=True)
-        if not cv2.imwrite(str(overlay), draw_plan(frame, res)):
-            raise InputError(f"{overlay}: could not write PNG")
+        write_png(overlay, draw_plan(frame, res))
     n, k = len(res.ids), len(res.pick_order)
     if res.status == "no_parts":
         say(f"no_parts: none of {n} candidate(s) is a {prod.name} ({res.timing_ms['total']:.0f} ms); wrote {out}")
@@ -98,6 +95,9 @@ def run(
     calib_error_mm: float = typer.Option(0.0, "--calib-error-mm", min=0.0, help="Inject hand-eye error."),
     segmenter: str = typer.Option("depth", "--segmenter",
                                   help="Segmentation backend: depth | masknet | masknet:MODEL_DIR."),
+    mode: str = typer.Option("realistic", "--mode",
+                             help="realistic: what a real cell knows (calibrated hand-eye, product.yaml, lift from "
+                                  "depth, Table 2 noise); oracle: the simulator's truths (labelled oracle)."),
 ) -> None:
     """Empty simulated pallets: capture, plan, pick, platform, conveyor; log every pick and summarise."""
     from cellsight.cells.depalletize.pipeline import PlanConfig
@@ -109,11 +109,13 @@ def run(
 
     if not sim:
         raise UsageError("only the simulated loop exists so far: pass --sim")
+    if mode not in ("realistic", "oracle"):
+        raise UsageError(f"--mode must be realistic or oracle, got {mode!r}")
     names = _lengths(length)
     lay, tp = parse_range(layers, "layers", 0, 40), parse_range(top, "top", 0, 16)
     get_segmenter(segmenter)  # a bad name or model folder fails here, before anything is written
+    output_dir(out)
     try:
-        out.mkdir(parents=True, exist_ok=True)
         log = (out / "picks.jsonl").open("w")
     except OSError as e:
         raise InputError(f"{out}: cannot write ({e.strerror})") from None
@@ -123,7 +125,7 @@ def run(
             cfg = PalletConfig(length_class=names[i % len(names)], layers=lay, top_remaining=tp, image_scale=scale)
             ps = make_pallet_scene(seed, i, cfg)
             lc = LoopConfig(plan=PlanConfig(segmenter=segmenter), layers_to_clear=layers_to_clear,
-                            calib_error_mm=calib_error_mm)
+                            calib_error_mm=calib_error_mm, mode=mode)
             r = run_pallet(ps, lc, i,
                            on_record=lambda rec: log.write(json.dumps(rec) + "\n"))
             runs.append(r)
@@ -183,11 +185,20 @@ def _register_depalletize_bench(bench_app: typer.Typer) -> None:
         quick: bool = typer.Option(False, "--quick", help="2 pallets per length, top layer only (same code path)."),
         pallets: int = typer.Option(10, "--pallets", min=1, help="Pallets per camshaft length."),
         layers: int = typer.Option(2, "--layers", min=0, help="Layers cleared per pallet (0 = whole pallet)."),
+        seed: int = typer.Option(990_000, "--seed", min=0, help="Pallet seed (990000: the evaluation seed)."),
+        mode: str = typer.Option("realistic", "--mode", help="realistic (default) | oracle (the simulator's truths)."),
     ) -> None:
         """Paper's grasp experiment: success rate, grasp error, segmentation F1, planning time."""
         from cellsight.bench.depalletize import run as bench_run
+        from cellsight.core.errors import UsageError
 
-        s = bench_run(2 if quick else pallets, 1 if quick else (layers or None), out_dir=out, progress=progress)
+        if mode not in ("realistic", "oracle"):
+            raise UsageError(f"--mode must be realistic or oracle, got {mode!r}")
+        s = bench_run(2 if quick else pallets, 1 if quick else (layers or None), seed=seed, out_dir=out,
+                      progress=progress, mode=mode)
+        say(f"mode {mode}" + (" (the simulator's truths: not comparable with a real cell)" if mode == "oracle" else
+                              f" (hand-eye error at the top layer {s['handeye_error_at_top_layer_mm']['mean']:.2f} "
+                              f"mm mean, {s['handeye_error_at_top_layer_mm']['max']:.2f} max)"))
         say("length   picks  fail  success   grasp err mean / max / std (mm)   cycle s/part")
         for lc, r in s["per_length"].items():
             e, cy = r["grasp_err_mm"], r.get("cycle_s") or {}

@@ -8,7 +8,7 @@ from typing import Any
 
 import typer
 
-from cellsight.cli.common import progress, run_jobs, say, write_json
+from cellsight.cli.common import check_outputs, progress, run_jobs, say, write_json
 from cellsight.core.errors import InputError, UsageError
 
 app = typer.Typer(help="Hard-drive scene analysis: gaps, pixel-to-3D mapping, predicates.", no_args_is_help=True)
@@ -105,6 +105,23 @@ def analyze(
         f"plane; not yet detected: {', '.join(doc['absent']) or '-'}; {doc['timing_ms']['total']:.0f} ms; wrote {out}")
 
 
+def _check_distance(distance_m: float | None) -> None:
+    from cellsight.core.frame import PLAUSIBLE_MEDIAN_DEPTH_M
+
+    lo, hi = PLAUSIBLE_MEDIAN_DEPTH_M
+    if distance_m is not None and not (math.isfinite(distance_m) and lo <= distance_m <= hi):
+        raise UsageError(f"--distance-m must be the camera-to-surface distance in metres, {lo:g}-{hi:g}, "
+                         f"got {distance_m:g}")
+
+
+def _form_factor_config(form_factor: str):
+    from cellsight.cells.disassembly.localize import FORM_FACTORS_MM, LocalizeConfig
+
+    if form_factor not in ("auto", *FORM_FACTORS_MM):
+        raise UsageError(f"--form-factor must be auto, {' or '.join(FORM_FACTORS_MM)}, got {form_factor!r}")
+    return LocalizeConfig(form_factor=form_factor)
+
+
 @app.command("screws")
 def screws(
     source: Path = typer.Argument(..., help="Frame folder (or .npz) or a plain image (PNG/JPEG)."),
@@ -113,25 +130,28 @@ def screws(
     distance_m: float = typer.Option(None, "--distance-m", help="Camera-to-surface distance (m) when there is no "
                                      "depth: sets the expected head size in pixels."),
     sources: str = typer.Option("all", "--sources", help="all (Hough + blobs) | hough"),
+    form_factor: str = typer.Option("auto", "--form-factor", help="Drive size for the scale from its outline when "
+                                    "there is no depth, pose or --distance-m: auto | 3.5 | 2.5."),
 ) -> None:
-    """Screw heads: circle candidates classified by the CNN ensemble (sizes in mm need depth or a distance)."""
+    """Screw heads: circle candidates classified by the CNN ensemble (sizes in mm need depth, a distance, or the
+    drive's outline in view)."""
     import cv2
     import numpy as np
 
+    from cellsight.cells.disassembly.photo import is_photo, read_photo
     from cellsight.cells.disassembly.screws import detect_screws, work_distance_m
     from cellsight.core.frame import load_frame
 
     if sources not in ("all", "hough"):
         raise UsageError(f"--sources must be all or hough, got {sources!r}")
+    _check_distance(distance_m)
+    loc_cfg = _form_factor_config(form_factor)
     K = depth = None
-    if source.suffix.lower() in (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff") and source.is_file():
-        img = cv2.imread(str(source), cv2.IMREAD_COLOR)
-        if img is None:
-            raise InputError(f"{source}: not a readable image")
-        rgb = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    if is_photo(source):
+        rgb = read_photo(source)
         z = distance_m
     else:
-        f = load_frame(source, check_depth=False)
+        f = load_frame(source)
         if f.rgb is None:
             raise InputError(f"{source}: the frame has no rgb.png; screws are found in the colour image")
         rgb, K, depth = f.rgb, f.intrinsics, f.depth_m
@@ -141,8 +161,23 @@ def screws(
 
         K = CameraIntrinsics.from_fov(rgb.shape[1], rgb.shape[0], 50.0)
         say("note: no intrinsics for a plain image; assuming a 50 deg horizontal field of view for --distance-m")
-    det = detect_screws(rgb, K, depth_m=depth, z_m=z, sources=sources)
-    write_json({"status": "ok", "screws": det.to_json(), "image_size": [rgb.shape[1], rgb.shape[0]]}, out)
+    doc_extra: dict[str, Any] = {}
+    px_per_mm = None
+    if depth is None and z is None:  # no scale from the camera: the drive's outline, when it is in view
+        from cellsight.cells.disassembly.localize import locate_drive
+
+        drive = locate_drive(rgb, loc_cfg)
+        px_per_mm = drive.scale_px_per_mm
+        doc_extra = {"scale_px_per_mm": None if px_per_mm is None else round(px_per_mm, 5),
+                     "scale_source": "drive_outline" if drive.found else None, "drive": drive.to_json()}
+    det = detect_screws(rgb, K, depth_m=depth, z_m=z, sources=sources, px_per_mm=px_per_mm)
+    screws_json = det.to_json()
+    if px_per_mm is not None:
+        for d, r in zip(screws_json, det.radii_px):
+            d["diameter_mm"] = round(float(2 * r / px_per_mm), 2)
+    status = "no_drive" if doc_extra and px_per_mm is None else "ok"
+    write_json({"status": status, "screws": screws_json, "image_size": [rgb.shape[1], rgb.shape[0]], **doc_extra},
+               out)
     if overlay is not None:
         from cellsight.cells.disassembly.overlay import write_overlay
 
@@ -151,7 +186,36 @@ def screws(
             cv2.circle(img, (int(round(u)), int(round(v))), int(round(r)), (40, 230, 60), 2, cv2.LINE_AA)
             cv2.putText(img, f"{sc:.2f}", (int(u + r), int(v - r)), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (40, 230, 60), 1)
         write_overlay(np.asarray(img), overlay)
-    say(f"{len(det)} screw(s); wrote {out}")
+    note = "" if status == "ok" else " (no drive outline in view: pixel sizes only, default head-size range)"
+    say(f"{len(det)} screw(s){note}; wrote {out}")
+
+
+@app.command("parts")
+def parts(
+    source: Path = typer.Argument(..., help="A plain photo (PNG/JPEG), a frame folder or an HDD scene folder "
+                                  "(its top view)."),
+    out: Path = typer.Option(..., "--out", help="parts.json"),
+    overlay: Path = typer.Option(None, "--overlay", help="Write an overlay PNG here."),
+    model: Path = typer.Option(None, "--model", help="Parts model folder (default: the shipped rgb model)."),
+    form_factor: str = typer.Option("auto", "--form-factor", help="Drive size for the scale from its outline: "
+                                    "auto | 3.5 | 2.5."),
+) -> None:
+    """Drive parts (the 12-class taxonomy) with masks in one image, plus the drive's outline and pixel scale."""
+    from cellsight.cells.disassembly.parts_image import find_image_parts, parts_overlay
+    from cellsight.cells.disassembly.photo import is_photo, read_photo
+
+    check_outputs({"parts JSON": out, "overlay": overlay}, [source])
+    loc_cfg = _form_factor_config(form_factor)
+    res = find_image_parts(read_photo(source) if is_photo(source) else source, model, loc_cfg)
+    write_json(res.doc, out)
+    if overlay is not None:
+        from cellsight.cells.disassembly.overlay import write_overlay
+
+        write_overlay(parts_overlay(res), overlay)
+    scale = res.doc["scale_px_per_mm"]
+    say(f"{len(res.doc['parts'])} part(s) in the {res.doc['image']['width']}x{res.doc['image']['height']} image; "
+        + (f"{scale:.3f} px/mm ({res.doc['scale_source']})" if scale is not None else
+           f"no scale ({res.doc['drive']['reason']})") + f"; status {res.doc['status']}; wrote {out}")
 
 
 def _one_hdd(args: tuple) -> str:

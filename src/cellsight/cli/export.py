@@ -6,7 +6,7 @@ from pathlib import Path
 
 import typer
 
-from cellsight.cli.common import say
+from cellsight.cli.common import check_outputs, output_errors, say
 
 app = typer.Typer(help="Export labelled frames (instances.png + classes.png) to COCO or YOLO-seg.",
                   no_args_is_help=True)
@@ -22,7 +22,7 @@ _LINK = typer.Option(False, "--link", help="Symlink the images instead of copyin
 _OVERWRITE = typer.Option(False, "--overwrite", help="Replace a previous export in --out.")
 
 
-def _frames(src: list[Path], preset: str):
+def _frames(src: list[Path], preset: str, out: Path):
     from cellsight.core.classes import PRESETS
     from cellsight.core.errors import NoDataError, UsageError
     from cellsight.io.labelled import find_frames
@@ -33,6 +33,7 @@ def _frames(src: list[Path], preset: str):
     if not frames:
         raise NoDataError(f"no labelled frame folders (camera.json + instances.png + classes.png) under "
                           f"{', '.join(map(str, src))}")
+    check_outputs({}, [*src, *frames], {"export folder": out})
     return frames, PRESETS[preset]
 
 
@@ -51,8 +52,10 @@ def coco(
     """COCO instance segmentation: images/{train,val}/ and annotations/instances_{train,val}.json."""
     from cellsight.io.coco import export_coco
 
-    frames, p = _frames(src, preset)
-    _report("COCO", export_coco(frames, out, p, min_pixels, val_fraction, seed, segmentation, link, overwrite))
+    frames, p = _frames(src, preset, out)
+    with output_errors(out):
+        s = export_coco(frames, out, p, min_pixels, val_fraction, seed, segmentation, link, overwrite)
+    _report("COCO", s)
 
 
 @app.command("yolo")
@@ -63,5 +66,7 @@ def yolo(
     """YOLO-seg (ultralytics): images/ and labels/ per split with normalised polygons, plus data.yaml."""
     from cellsight.io.yolo import export_yolo
 
-    frames, p = _frames(src, preset)
-    _report("YOLO-seg", export_yolo(frames, out, p, min_pixels, val_fraction, seed, link, overwrite))
+    frames, p = _frames(src, preset, out)
+    with output_errors(out):
+        s = export_yolo(frames, out, p, min_pixels, val_fraction, seed, link, overwrite)
+    _report("YOLO-seg", s)

@@ -186,4 +186,15 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def run() -> None:
-    sys.exit(main())
+    code = main()
+    if code == 130:
+        # Interrupted: every handler has run (temp files removed, journals closed). Worker threads of the renderer's
+        # pool may still be inside a compiled kernel; finalising the interpreter around them can turn the exit status
+        # into 1, so leave at once with the documented 130.
+        for stream in (sys.stdout, sys.stderr):
+            try:
+                stream.flush()
+            except (OSError, ValueError):
+                pass
+        os._exit(130)
+    sys.exit(code)

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import typer
 
-from cellsight.cli.common import run_jobs, say
+from cellsight.cli.common import output_dir, output_errors, run_jobs, say
 from cellsight.core.errors import UsageError
 
 app = typer.Typer(help="Render simulated RGB-D scenes with ground truth.", no_args_is_help=True)
@@ -64,9 +64,10 @@ def tuberack(
     )
     if names and cfg.types[0] > len(names):
         raise UsageError(f"--types asks for at least {cfg.types[0]} types but --type-names lists {len(names)}")
-    out.mkdir(parents=True, exist_ok=True)
+    output_dir(out, inputs=[rack_yaml])
     jobs = [(out / f"scene_{i:05d}", seed, i, cfg, rack, local_views) for i in range(start, start + n)]
-    run_jobs(_one_scan, jobs, workers, "rendering tube racks")
+    with output_errors(out):
+        run_jobs(_one_scan, jobs, workers, "rendering tube racks")
     say(f"wrote {n} tube-rack scan(s) to {out} (sensor {sensor}{', with local views' if local_views else ''})")
 
 
@@ -83,5 +84,8 @@ def handeye(
 
     if mode not in MODES:
         raise UsageError(f"unknown mode {mode!r}; choose eye_in_hand or eye_to_hand")
-    simulate_handeye(n, mode, seed).write(out)
+    output_dir(out)
+    run = simulate_handeye(n, mode, seed)
+    with output_errors(out):
+        run.write(out)
     say(f"wrote {n} {mode} calibration views to {out}")

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import typer
 
-from cellsight.cli.common import say, write_json
+from cellsight.cli.common import check_outputs, output_dir, output_errors, say, write_json, write_png
 
 app = typer.Typer(help="Tube-rack cell: rack localisation and slot occupancy.", no_args_is_help=True)
 
@@ -29,24 +29,35 @@ def load_rack(frame_dir: Path, rack: Path | None):
     return RackModel.from_yaml(path) if path else RackModel.standard()
 
 
+#: Exit code of a result that cannot be trusted (status no_rack, degenerate or error; the JSON says which): the
+#: input could not give an answer, as for bad input.
+UNTRUSTED_EXIT = 3
+
+
+def fail(status: str, message: str) -> None:
+    """One line on stderr for a non-ok result, then exit ``UNTRUSTED_EXIT``."""
+    typer.echo(f"{status}: {message}", err=True)
+    raise typer.Exit(UNTRUSTED_EXIT)
+
+
 @app.command("occupancy")
 def occupancy(
     frame_dir: Path = typer.Argument(..., help="Frame folder (or .npz) of a view from above the rack."),
     rack: Path | None = typer.Option(None, "--rack", help="rack.yaml (default: the scan's, else the standard 5x10)."),
     out: Path | None = typer.Option(None, "--out", help="Write the result JSON here."),
     overlay: Path | None = typer.Option(None, "--overlay", help="Write a PNG with the fitted grid and occupancy."),
-    method: str = typer.Option("auto", "--method", help="geometric | learned | auto"),
+    method: str = typer.Option("auto", "--method", help="geometric | learned (slot model; any grid) | frame (the "
+                               "paper's whole-frame model; 5x10 racks only) | auto"),
     depth_model: Path | None = typer.Option(None, "--depth-model", help="Local Depth Anything V2 folder (RGB-only "
                                             "frames, learned method); default $CELLSIGHT_DEPTH_ANYTHING."),
 ) -> None:
     """Localise the rack and decide which slots hold a tube."""
-    import cv2
     import open3d  # noqa: F401  (imported here so the reported timings are the algorithm's, not the import's)
 
     from cellsight.cells.tuberack import draw_occupancy, estimate_occupancy
-    from cellsight.core.errors import InputError
     from cellsight.core.frame import load_frame
 
+    check_outputs({"result JSON": out, "overlay": overlay}, [frame_dir, rack])
     model = load_rack(frame_dir, rack)
     frame = load_frame(frame_dir)
     res = estimate_occupancy(frame, model, method, depth_model=depth_model)
@@ -55,12 +66,9 @@ def occupancy(
     data["rack"] = model.name
     write_json(data, out)
     if overlay is not None:
-        overlay.parent.mkdir(parents=True, exist_ok=True)
-        if not cv2.imwrite(str(overlay), draw_occupancy(frame, model, res)):
-            raise InputError(f"{overlay}: could not write PNG")
+        write_png(overlay, draw_occupancy(frame, model, res))
     if res.status != "ok":
-        say(f"{res.status}: {res.message}")
-        raise typer.Exit(0 if res.status == "no_rack" else 3)
+        fail(res.status, res.message)
     n = f"{int(res.occupancy.sum())}/{res.occupancy.size} slots occupied"
     if res.pose is None:
         say(f"{res.method} ({res.timing_ms['occupancy']:.0f} ms, no rack pose from this method): {n}")
@@ -84,25 +92,20 @@ def analyze(
     import open3d  # noqa: F401  (timings below are the algorithm's, not the import's)
 
     from cellsight.cells.tuberack.analyze import analyze_scan
-    from cellsight.recognize.library import TypeLibrary
 
+    check_outputs({"result JSON": out, "type library": library}, [scan, rack])
     model = load_rack(scan, rack)
-    lib = TypeLibrary(library) if library else None
-    try:
-        res = analyze_scan(scan, model, lib, scan_id)
-    finally:
-        if lib is not None:
-            lib.close()
+    # The library is opened (and created) by analyze_scan only once the scan has a trustworthy result.
+    res = analyze_scan(scan, model, library, scan_id)
     write_json(res, out)
     if res["status"] != "ok":
-        say(f"{res['status']}: {res['message']}")
-        raise typer.Exit(0 if res["status"] == "no_rack" else 3)
+        fail(res["status"], res["message"])
     occupied = [s for s in res["slots"] if s["occupied"]]
     new = sorted({s["type_id"] for s in occupied if s.get("new_type")})
     n_types = len({s.get("type_id") for s in occupied if s.get("type_id") is not None})
     source = f"{res['local_views']} local views" if res["local_views"] else "the global view"
     say(f"{len(occupied)} tubes, {res['caps_found']} caps measured from {source}"
-        + (f"; {n_types} types" if lib is not None else "") + (f", new type ids {new}" if new else "")
+        + (f"; {n_types} types" if library is not None else "") + (f", new type ids {new}" if new else "")
         + f" ({res['timing_ms']['total']:.0f} ms)")
     for r in range(res["rows"]):
         row = {s["col"]: s for s in res["slots"] if s["row"] == r}
@@ -132,6 +135,8 @@ def scan(
     if not sim:
         raise UsageError("only the simulated scan exists so far: pass --sim (real robots: see docs/tuberack.md)")
     cfg = TubeRackConfig(tubes=parse_range(tubes, "tubes", 0, 50), types=parse_range(types, "types", 1))
-    s = simulated_scan(out, seed, index, cfg, planner=planner)
+    output_dir(out, "scan folder")
+    with output_errors(out):
+        s = simulated_scan(out, seed, index, cfg, planner=planner)
     say(f"{planner} scan: {s['views']} local views, robot motion {s['motion_s']:.1f} s "
         f"(global view: {s['status']}); wrote {out}")

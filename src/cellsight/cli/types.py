@@ -7,11 +7,16 @@ from pathlib import Path
 
 import typer
 
-from cellsight.cli.common import say
+from cellsight.cli.common import check_outputs, output_errors, say
 
 app = typer.Typer(help="The tube-type library: list, show, name, merge, delete, check, backup, restore.",
                   no_args_is_help=True)
 LIB = typer.Option(..., "--library", help="Type library file (SQLite).")
+_MAX_ID = 2**63 - 1  # SQLite's INTEGER
+
+
+def _id(help_text: str = "Type id."):
+    return typer.Argument(..., min=1, max=_MAX_ID, help=help_text)
 
 
 def _open(path: Path):
@@ -35,7 +40,7 @@ def list_types(library: Path = LIB, as_json: bool = typer.Option(False, "--json"
 
 
 @app.command("show")
-def show(type_id: int = typer.Argument(...), library: Path = LIB) -> None:
+def show(type_id: int = _id(), library: Path = LIB) -> None:
     """One type as JSON (with its prototype)."""
     with _open(library) as lib:
         t = lib.get(type_id)
@@ -43,7 +48,7 @@ def show(type_id: int = typer.Argument(...), library: Path = LIB) -> None:
 
 
 @app.command("name")
-def name(type_id: int = typer.Argument(...), new_name: str = typer.Argument(...), library: Path = LIB) -> None:
+def name(type_id: int = _id(), new_name: str = typer.Argument(...), library: Path = LIB) -> None:
     """Give a type a human name, e.g. "EDTA 13x75"."""
     with _open(library) as lib:
         t = lib.name(type_id, new_name)
@@ -51,7 +56,8 @@ def name(type_id: int = typer.Argument(...), new_name: str = typer.Argument(...)
 
 
 @app.command("merge")
-def merge(keep: int = typer.Argument(...), other: int = typer.Argument(...), library: Path = LIB) -> None:
+def merge(keep: int = _id("Type id to keep."), other: int = _id("Type id merged into KEEP."),
+          library: Path = LIB) -> None:
     """Merge type OTHER into KEEP (their observations pool; OTHER is deleted)."""
     with _open(library) as lib:
         t = lib.merge(keep, other)
@@ -59,7 +65,7 @@ def merge(keep: int = typer.Argument(...), other: int = typer.Argument(...), lib
 
 
 @app.command("delete")
-def delete(type_id: int = typer.Argument(...), library: Path = LIB) -> None:
+def delete(type_id: int = _id(), library: Path = LIB) -> None:
     """Delete a type and its observations."""
     with _open(library) as lib:
         lib.delete(type_id)
@@ -83,7 +89,9 @@ def backup(out: Path = typer.Argument(..., help="New backup file."), library: Pa
     """A consistent copy of the library (safe while scans write to it), checked before it is kept."""
     from cellsight.recognize.library import backup_library
 
-    info = backup_library(library, out)
+    check_outputs({"backup": out}, [library])
+    with output_errors(out):
+        info = backup_library(library, out)
     say(f"backed up {library} to {out} ({info['types']} types, {info['observations']} observations)")
 
 
@@ -93,5 +101,7 @@ def restore(backup_file: Path = typer.Argument(..., help="Backup made by `types 
     """Replace the library with a checked backup (a damaged or missing library file is replaced whole)."""
     from cellsight.recognize.library import restore_library
 
-    info = restore_library(backup_file, library)
+    check_outputs({"library": library}, [backup_file])
+    with output_errors(library):
+        info = restore_library(backup_file, library)
     say(f"restored {library} from {backup_file} ({info['types']} types, {info['observations']} observations)")

@@ -42,8 +42,8 @@ class CellConfig:
         if not p.is_file():
             raise InputError(f"{p}: no such cell file")
         try:
-            d = yaml.safe_load(p.read_text()) or {}
-        except yaml.YAMLError as e:
+            d = yaml.safe_load(p.read_text(encoding="utf-8")) or {}
+        except (yaml.YAMLError, UnicodeDecodeError, RecursionError) as e:
             raise ConfigError(f"{p}: invalid YAML ({e.__class__.__name__})") from None
         if not isinstance(d, dict):
             raise ConfigError(f"{p}: expected a mapping")

@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 
 from cellsight.core.errors import InputError, UsageError
+from cellsight.core.files import write_atomic
 from cellsight.core.frame import save_frame
 from cellsight.core.rack import RackModel
 from cellsight.hw.base import Arm, Camera, HardwareError, Slot
@@ -112,13 +113,21 @@ def frame_dir(out: Path, index: int) -> Path:
 
 
 def write_labelled_frame(frame: Any, path: Path, gt: dict[str, Any]) -> Path:
-    """Frame folder + gt.json, written under a temporary name and renamed into place (atomic on POSIX)."""
+    """Frame folder + gt.json, written under a temporary name and renamed into place (atomic on POSIX); the
+    temporary folder is removed when that fails. ``path`` must not exist (an existing folder is refused)."""
+    if path.exists():
+        raise InputError(f"{path}: exists without gt.json (not a frame this run wrote completely); move it away "
+                         "and rerun the same command to resume")
     tmp = path.with_name("." + path.name + ".tmp")
     if tmp.exists():
         shutil.rmtree(tmp)
-    save_frame(frame, tmp)
-    (tmp / "gt.json").write_text(json.dumps(gt, indent=1) + "\n")
-    os.replace(tmp, path)
+    try:
+        save_frame(frame, tmp)
+        (tmp / "gt.json").write_text(json.dumps(gt, indent=1) + "\n")
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            shutil.rmtree(tmp, ignore_errors=True)
     return path
 
 
@@ -144,12 +153,16 @@ def _open_dataset(out: Path, rack: RackModel, initial: RackState, settings: dict
     resumed = cfg_path.exists()
     if resumed:
         _settings_match(json.loads(cfg_path.read_text()), settings)
+        for d in sorted((out / "frames").glob("[0-9]*")):  # refused before anything is written or moved
+            if not (d / "gt.json").exists():
+                raise InputError(f"{d}: exists without gt.json (not a frame this run wrote completely); move it "
+                                 "away and rerun the same command to resume")
     else:
         if out.exists() and any(out.iterdir()):
             raise UsageError(f"{out} is not empty and holds no collection run (collect.json); use a new --out")
         (out / "frames").mkdir(parents=True, exist_ok=True)
-        (out / "initial_state.json").write_text(json.dumps(initial.to_json(rack.name), indent=1) + "\n")
-    cfg_path.write_text(json.dumps(settings, indent=1) + "\n")  # steps may have grown
+        write_atomic(out / "initial_state.json", json.dumps(initial.to_json(rack.name), indent=1) + "\n")
+    write_atomic(cfg_path, json.dumps(settings, indent=1) + "\n")  # steps may have grown
     for stale in (out / "frames").glob(".*.tmp"):
         shutil.rmtree(stale)
     return resumed

@@ -2,8 +2,15 @@
 transfer platform (head/tail sensor, re-grasp at the centre) -> conveyor (alternating head-to-tail).
 
 The camera sits on a gantry with two stations along the pallet (one 0.94 x 0.70 m view cannot hold 1.2 x 1.2 m); a
-lift keeps it 0.8 m above the top layer (in a real cell: from the last frame's depth; here: from the simulator).
-Each station's hand-eye transform is the calibrated one; ``calib_error_*`` perturbs it to exercise failures.
+lift keeps it 0.8 m above the top layer.
+
+Two modes. ``realistic`` (the default, and the benchmark's) gives the planner only what a real cell knows: the
+hand-eye transform from the simulated calibration procedure (``simulate_calibration``: ``calibrate points`` on
+marker pairs measured by the sensor, its error carried into every pick), the product from a product.yaml (the
+drawing's length in whole millimetres and the line's diameter range, not the simulator's shaft), the lift set from
+the last frame's depth (the first from a capture at the cell's home height), and the paper's Table 2 depth noise
+(``fm811_table2``). ``oracle`` gives it the simulator's truths: the true hand-eye, the shaft's exact length and
+radius, the lift at the true top, the datasheet noise. ``calib_error_*`` perturbs the hand-eye further in both.
 On a failed pick the loop re-captures and re-plans; after ``max_consecutive_failures`` failures within
 ``same_place_m`` of each other it halts and asks for recalibration or an operator.
 """
@@ -18,6 +25,9 @@ from typing import Any
 import numpy as np
 
 from cellsight.cells.depalletize.pipeline import PlanConfig, plan_frame
+from cellsight.cells.depalletize.product import ProductModel
+from cellsight.core.errors import UsageError
+from cellsight.core.geometry import backproject_pixels, transform_points
 from cellsight.core.transforms import invert, make_transform, rotation_about
 from cellsight.hw.pallet_cell import Conveyor, CycleModel, MagneticGripper, TransferPlatform
 from cellsight.sim.scenes.pallet import PalletScene, sensor_rng
@@ -25,6 +35,12 @@ from cellsight.sim.sensors import get_sensor
 
 #: Shafts within this height of the highest one seen are on the top layer (layers are 60 mm apart).
 TOP_TOL_M = 0.03
+MODES = ("realistic", "oracle")
+#: The realistic loop's sensor: the FM811 as the paper measured it (Table 2).
+REALISTIC_SENSOR = "fm811_table2"
+#: Percentile of the frame's world heights taken as the top of the stack when the lift is set from depth (the top
+#: layer's shafts and heads are the highest surfaces; 98 % leaves sensor outliers out).
+TOP_PERCENTILE = 98.0
 
 
 @dataclass(frozen=True)
@@ -38,6 +54,9 @@ class LoopConfig:
     calib_error_mm: float = 0.0  # translation error of the hand-eye transform (random direction)
     calib_error_deg: float = 0.0  # rotation error (random axis)
     calib_seed: int = 0
+    mode: str = "realistic"  # "realistic" | "oracle" (see the module docstring)
+    handeye_pairs: int = 12  # realistic: marker positions of the simulated `calibrate points` procedure
+    product: ProductModel | None = None  # realistic: None = the pallet's product.yaml (``product_for``)
     gripper: MagneticGripper = field(default_factory=MagneticGripper)
     platform: TransferPlatform = field(default_factory=TransferPlatform)
     cycle: CycleModel = field(default_factory=CycleModel)
@@ -53,6 +72,8 @@ class PalletRun:
     remaining: int  # target shafts left on the pallet at the end
     double_picks: int
     captures: int
+    mode: str = "oracle"
+    calibration: dict[str, Any] = field(default_factory=dict)  # realistic: the simulated hand-eye calibration
 
 
 def calibration_error(mm: float, deg: float, seed: int) -> np.ndarray:
@@ -73,6 +94,7 @@ class _Cell:
     T_robot_world: np.ndarray
     sensor: Any
     stations: list[int]
+    calibration: dict[str, Any] = field(default_factory=dict)
 
 
 @dataclass
@@ -89,11 +111,26 @@ class _LoopState:
     rendered_state: frozenset[int] | None = None
     halted: bool = False
     message: str = ""
+    top_z: float | None = None  # realistic: world z of the stack's top, measured from the last frame's depth
+
+
+def product_for(ps: PalletScene) -> ProductModel:
+    """The product.yaml of a simulated pallet's product, as a line would write it: the drawing's length in whole
+    millimetres, the diameter range of the line (``PalletConfig.diameter_m``), not the simulated shaft's values."""
+    L = float(round(ps.spec.length_m * 1000))
+    lo, hi = (round(1000 * d, 1) for d in ps.config.diameter_m)
+    return ProductModel(name=f"camshaft_{L:.0f}mm", length_mm=(L, L), diameter_mm=(lo, hi))
 
 
 def loop_plan_config(config: LoopConfig, ps: PalletScene) -> PlanConfig:
-    """The planner's settings: with ``know_length`` the product's nominal length and radius are given to it."""
+    """The planner's settings. Realistic: the product from its product.yaml (length, nominal radius; every
+    candidate verified against it). Oracle with ``know_length``: the simulated shaft's exact length and radius."""
     plan_cfg = config.plan
+    if config.mode == "realistic":
+        prod = config.product or product_for(ps)
+        length = prod.length_mm[0] / 1000 if prod.length_mm[0] == prod.length_mm[1] else None
+        return replace(plan_cfg, product=prod, grasp=replace(plan_cfg.grasp, part_length_m=length,
+                                                             radius_m=prod.nominal_radius_m))
     if config.know_length:
         plan_cfg = replace(plan_cfg, grasp=replace(plan_cfg.grasp, part_length_m=ps.spec.length_m,
                                                    radius_m=ps.spec.radius_m))
@@ -107,11 +144,47 @@ def target_parts(ps: PalletScene, layers_to_clear: int | None) -> set[int]:
     return {i for i in ps.present if ps.parts[i].layer > lowest}
 
 
+def simulate_calibration(ps: PalletScene, sensor: Any, n_pairs: int, seed: int) -> tuple[np.ndarray, dict[str, Any]]:
+    """The `calibrate points` procedure in the simulated cell: the robot holds a marker at ``n_pairs`` positions
+    spread over station 0's view at 0.6-1.0 m; the camera measures each with the sensor's noise (``sigma_z`` along
+    the optical axis, a third of it across: a marker's centre comes from many pixels, its depth from the sensor's
+    Z error); Kabsch fits T_robot_camera. Returns (T_true_est error in the camera frame, a report with the fit's
+    residuals and the transform's true error at the pallet)."""
+    from cellsight.calib.points import calibrate_points
+
+    view = ps.view(0)
+    T_true, K = ps.T_robot_camera(view), view.intrinsics
+    rng = np.random.default_rng([seed, ps.seed, ps.index, 78])  # one calibration per simulated cell (pallet)
+    uv = rng.uniform([0.1 * K.width, 0.1 * K.height], [0.9 * K.width, 0.9 * K.height], (n_pairs, 2))
+    z = rng.uniform(0.6, 1.0, n_pairs)
+    cam_true = backproject_pixels(uv, z, K)
+    robot = transform_points(T_true, cam_true)
+    sig = np.asarray(sensor.sigma_z(z), float) if hasattr(sensor, "sigma_z") else np.full(n_pairs, 0.001)
+    cam = cam_true + rng.normal(size=(n_pairs, 3)) * np.column_stack([sig / 3, sig / 3, sig])
+    fit = calibrate_points(cam, robot, "kabsch")
+    T_err = invert(T_true) @ fit.T_robot_camera
+    # The transform's true error where picks happen: a 5 x 5 grid over the view, on the top layer.
+    gu, gv = np.meshgrid(np.linspace(0.1, 0.9, 5) * K.width, np.linspace(0.1, 0.9, 5) * K.height)
+    probe = backproject_pixels(np.column_stack([gu.ravel(), gv.ravel()]), ps.config.camera_height_m, K)
+    err = 1000 * np.linalg.norm(transform_points(T_err, probe) - probe, axis=1)
+    report = {"pairs": n_pairs, "residual_mean_mm": round(float(fit.residuals_mm.mean()), 3),
+              "error_at_top_layer_mm": round(float(err.mean()), 3), "error_at_top_layer_max_mm": round(float(
+                  err.max()), 3)}
+    return T_err, report
+
+
 def _setup(ps: PalletScene, c: LoopConfig) -> _Cell:
+    if c.mode not in MODES:
+        raise UsageError(f"unknown loop mode {c.mode!r}; choose realistic or oracle")
     target = frozenset(target_parts(ps, c.layers_to_clear))
     T_err = calibration_error(c.calib_error_mm, c.calib_error_deg, c.calib_seed)
-    return _Cell(c, loop_plan_config(c, ps), target, T_err, invert(ps.T_world_robot), get_sensor(ps.config.sensor),
-                 list(range(len(ps.config.stations_y_m))))
+    sensor, calib = get_sensor(ps.config.sensor), {}
+    if c.mode == "realistic":
+        sensor = get_sensor(REALISTIC_SENSOR)
+        T_cal, calib = simulate_calibration(ps, sensor, c.handeye_pairs, c.calib_seed)
+        T_err = T_cal @ T_err
+    return _Cell(c, loop_plan_config(c, ps), target, T_err, invert(ps.T_world_robot), sensor,
+                 list(range(len(ps.config.stations_y_m))), calib)
 
 
 def run_pallet(ps: PalletScene, config: LoopConfig | None = None, pallet: int = 0,
@@ -120,6 +193,8 @@ def run_pallet(ps: PalletScene, config: LoopConfig | None = None, pallet: int = 
     c = config or LoopConfig()
     cell = _setup(ps, c)
     conveyor, records, st = Conveyor(), [], _LoopState()
+    if c.mode == "realistic":
+        _set_lift_from_home(ps, cell, st)
     for cycle in range(c.max_cycles):
         if not cell.target & ps.present:
             st.message = "pallet emptied" if not ps.present else f"top {c.layers_to_clear} layer(s) emptied"
@@ -142,7 +217,8 @@ def run_pallet(ps: PalletScene, config: LoopConfig | None = None, pallet: int = 
             break
     else:
         st.halted, st.message = True, f"halted: cycle limit {c.max_cycles} reached"
-    return PalletRun(records, st.halted, st.message, len(cell.target & ps.present), st.double, st.captures)
+    return PalletRun(records, st.halted, st.message, len(cell.target & ps.present), st.double, st.captures, c.mode,
+                     cell.calibration)
 
 
 def _refresh_renderer(ps: PalletScene, st: _LoopState) -> None:
@@ -154,10 +230,33 @@ def _refresh_renderer(ps: PalletScene, st: _LoopState) -> None:
         st.renderer, st.rendered_state = Renderer(ps.build_scene()), state
 
 
+def measure_top_z(frame: Any, T_world_camera: np.ndarray) -> float | None:
+    """World z of the stack's top from a frame's depth (``TOP_PERCENTILE`` of its points' heights), or None."""
+    pts = frame.xyz()[frame.valid_depth()]
+    if len(pts) < 100:
+        return None
+    return float(np.percentile(transform_points(T_world_camera, pts[::7])[:, 2], TOP_PERCENTILE))
+
+
+def _set_lift_from_home(ps: PalletScene, cell: _Cell, st: _LoopState) -> None:
+    """Realistic start: a capture from the cell's home height (above the tallest stack it takes) measures the top."""
+    from cellsight.sim.capture import capture
+
+    _refresh_renderer(ps, st)
+    home = ps.axis_z(ps.config.layers[1] - 1) + ps.spec.radius_m
+    view = ps.view(0, home)
+    cap = capture(st.renderer, view, cell.sensor, ps.config.render, sensor_rng(ps, st.captures))
+    st.captures += 1
+    st.top_z = measure_top_z(cap.frame, ps.T_world_robot @ ps.T_robot_camera(view) @ cell.T_err)
+
+
 def _capture_at(ps: PalletScene, cell: _Cell, st: _LoopState, station: int, seen: dict[int, tuple]) -> None:
-    seen[station] = _look(ps, station, st.renderer, cell.sensor, st.captures, cell.plan, cell.T_err)
+    seen[station] = _look(ps, station, st.renderer, cell.sensor, st.captures, cell.plan, cell.T_err, st.top_z)
     st.captures += 1
     st.level[station] = seen[station][4]
+    if cell.config.mode == "realistic":  # the lift follows the measured top (what a real cell's controller knows)
+        top = measure_top_z(seen[station][1].frame, ps.T_world_robot @ seen[station][3])
+        st.top_z = top if top is not None else st.top_z
 
 
 def choose_station(ps: PalletScene, cell: _Cell, st: _LoopState, seen: dict[int, tuple]) -> float:
@@ -272,11 +371,12 @@ def _failed_pick(c: LoopConfig, st: _LoopState, p_robot: np.ndarray, reason: str
 
 
 def _look(ps: PalletScene, station: int, renderer: Any, sensor: Any, capture_index: int, plan_cfg: PlanConfig,
-          T_err: np.ndarray) -> tuple[Any, Any, Any, np.ndarray, float]:
-    """Capture and plan at ``station``: (view, capture, plan, T_robot_camera estimate, highest grasp robot z)."""
+          T_err: np.ndarray, top_z: float | None = None) -> tuple[Any, Any, Any, np.ndarray, float]:
+    """Capture and plan at ``station`` (the lift at ``top_z``, None: the true top): (view, capture, plan,
+    T_robot_camera estimate, highest grasp robot z)."""
     from cellsight.sim.capture import capture
 
-    view = ps.view(station)
+    view = ps.view(station, top_z)
     cap = capture(renderer, view, sensor, ps.config.render, sensor_rng(ps, capture_index))
     T_est = ps.T_robot_camera(view) @ T_err
     plan = plan_frame(cap.frame, plan_cfg, T_est)
@@ -304,7 +404,14 @@ def summarize(runs: list[PalletRun], length_class: str | None = None) -> dict[st
         "failure_reasons": _count(r["reason"].split(":")[0] for r in recs if not r["success"]),
         "captures": sum(r.captures for r in runs),
         "plan_ms_median": round(float(np.median([r["plan_ms"] for r in recs])), 2) if recs else None,
+        # "oracle": the simulator's truths were given to the planner (not comparable with a real cell's figures)
+        "mode": "+".join(sorted({r.mode for r in runs})) or None,
     }
+    cal = [r.calibration for r in runs if r.calibration]
+    if cal:
+        out["handeye_error_at_top_layer_mm"] = {
+            "mean": round(float(np.mean([c["error_at_top_layer_mm"] for c in cal])), 3),
+            "max": round(float(np.max([c["error_at_top_layer_max_mm"] for c in cal])), 3)}
     if picks:
         # Robot time per shaft moved, failed attempts included.
         per_part = float(cyc.sum() / picks)

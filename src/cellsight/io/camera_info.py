@@ -12,7 +12,7 @@ import numpy as np
 import yaml
 
 from cellsight.core.camera import CameraIntrinsics
-from cellsight.core.errors import ConfigError, InputError
+from cellsight.core.errors import ConfigError, InputError, read_float, read_floats, read_int
 
 FORMATS = ("camera_json", "ros", "ros1_msg", "ros2_msg", "open3d", "realsense")
 
@@ -70,11 +70,13 @@ def to_open3d(K: CameraIntrinsics) -> dict[str, Any]:
 
 
 def from_realsense(d: dict[str, Any]) -> CameraIntrinsics:
-    """pyrealsense2 ``rs.intrinsics`` as JSON: ``width, height, ppx, ppy, fx, fy, model, coeffs``."""
-    return CameraIntrinsics(
-        int(d["width"]), int(d["height"]), float(d["fx"]), float(d["fy"]), float(d["ppx"]), float(d["ppy"]),
-        _dist(d.get("coeffs")),
-    )
+    """pyrealsense2 ``rs.intrinsics`` as JSON: ``width, height, ppx, ppy, fx, fy, model, coeffs``. Numbers are read
+    strictly (``width: 32.7`` or ``true`` is refused, not truncated to 32 or 1)."""
+    src = "RealSense intrinsics"
+    w, h = (read_int(d[k], k, src) for k in ("width", "height"))
+    fx, fy, cx, cy = (read_float(d[k], k, src) for k in ("fx", "fy", "ppx", "ppy"))
+    coeffs = d.get("coeffs")
+    return CameraIntrinsics(w, h, fx, fy, cx, cy, _dist(None if coeffs is None else read_floats(coeffs, "coeffs", src)))
 
 
 def to_realsense(K: CameraIntrinsics) -> dict[str, Any]:

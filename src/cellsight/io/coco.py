@@ -26,6 +26,7 @@ import numpy as np
 
 from cellsight.core.classes import ClassPreset
 from cellsight.core.errors import InputError, NoDataError, UsageError
+from cellsight.core.files import copy_atomic, write_atomic
 from cellsight.core.rle import encode_mask
 from cellsight.io.labelled import MIN_PIXELS, load_sample
 
@@ -100,7 +101,7 @@ def place_image(src: Path, dst: Path, link: bool) -> None:
     if link:
         dst.symlink_to(src.resolve())
     else:
-        shutil.copyfile(src, dst)
+        copy_atomic(src, dst)
 
 
 def mask_polygons(mask: np.ndarray, edges: bool = False, min_points: int = 3) -> list[np.ndarray]:
@@ -165,7 +166,7 @@ def export_coco(frames: Sequence[Path], out: str | os.PathLike[str], preset: Cla
         path.parent.mkdir(parents=True, exist_ok=True)
         doc = {"info": {"description": f"cellsight export ({preset.name})", "version": "1"},
                "images": images, "annotations": anns, "categories": categories}
-        path.write_text(json.dumps(doc) + "\n")
+        write_atomic(path, json.dumps(doc) + "\n")
         summary.images[split], summary.instances[split] = len(images), len(anns)
         summary.files.append(path)
     return summary

@@ -23,6 +23,7 @@ import yaml
 
 from cellsight.core.classes import ClassPreset
 from cellsight.core.errors import NoDataError
+from cellsight.core.files import write_atomic
 from cellsight.io.coco import SPLITS, ExportSummary, frame_names, mask_polygons, place_image, prepare_out, split_frames
 from cellsight.io.labelled import MIN_PIXELS, load_sample
 
@@ -78,13 +79,13 @@ def export_yolo(frames: Sequence[Path], out: str | os.PathLike[str], preset: Cla
                 poly = mask_to_yolo(m)
                 if poly is not None:
                     lines.append(" ".join([str(int(c)), *(f"{v:.6f}" for v in poly.ravel())]))
-            (out / "labels" / split / f"{names[f]}.txt").write_text("".join(ln + "\n" for ln in lines))
+            write_atomic(out / "labels" / split / f"{names[f]}.txt", "".join(ln + "\n" for ln in lines))
             n_inst += len(lines)
         summary.images[split], summary.instances[split] = len(splits[split]), n_inst
     data = {"path": str(out.resolve()), "train": "images/train",
             "val": "images/val" if splits["val"] else "images/train",
             "names": dict(enumerate(preset.names))}
-    (out / "data.yaml").write_text(f"# cellsight export yolo (preset {preset.name})\n"
-                                   + yaml.safe_dump(data, sort_keys=False))
+    write_atomic(out / "data.yaml", f"# cellsight export yolo (preset {preset.name})\n"
+                 + yaml.safe_dump(data, sort_keys=False))
     summary.files.append(out / "data.yaml")
     return summary

@@ -150,11 +150,18 @@ class StructuredLightSensor:
         return zn
 
 
+def fm811_table2() -> StructuredLightSensor:
+    """The FM811 as the depalletizing paper measured it in its cell (Table 2): Z error 3.29 mm at 800 mm and 8.23 mm
+    at 2000 mm, six times the datasheet's figure at 0.8 m; the realistic pick loop uses it."""
+    return StructuredLightSensor(name="fm811_table2", z1_m=0.8, s1_m=0.00329, z2_m=2.0, s2_m=0.00823)
+
+
 SENSORS = {
     "ideal": IdealSensor,
     "d405": StereoSensor,
     "nerian": nerian_like,
     "fm811": StructuredLightSensor,
+    "fm811_table2": fm811_table2,
 }
 
 

@@ -319,6 +319,9 @@ def train(out_dir: str | Path, config: str | MaskNetConfig = "lite", n_train: in
 
     r = _Run(Path(out_dir), n_train, n_val, epochs, batch, lr0, lrf, momentum, weight_decay, seed, data_dirs,
              time_limit_min, layers, train_seed, sim_data, init, command)
+    if resume and not (r.out / "checkpoint.pt").is_file():  # refused before anything is rendered or written
+        raise InputError(f"{r.out / 'checkpoint.pt'}: no checkpoint to resume from; leave out --resume to start "
+                         "afresh")
     cfg, init_state = _resolve_config(config, init, preset)
     torch.manual_seed(seed)
     r.out.mkdir(parents=True, exist_ok=True)
@@ -332,7 +335,7 @@ def train(out_dir: str | Path, config: str | MaskNetConfig = "lite", n_train: in
     opt = torch.optim.SGD(param_groups(model, weight_decay), lr=lr0, momentum=momentum, nesterov=True)
     sch = Schedule.of(len(ds), epochs, batch, lr0, lrf, time_limit_min)
     ckpt = r.out / "checkpoint.pt"
-    start_epoch, history = _resume(ckpt, model, opt, log) if resume and ckpt.is_file() else (0, [])
+    start_epoch, history = _resume(ckpt, model, opt, log) if resume else (0, [])
     train_s = sum(h.get("time_s", 0.0) for h in history)
     for ep in range(start_epoch, epochs):
         sums, done, dt = _train_epoch(model, opt, ds, cfg, sch, ep, seed, train_s, progress, epochs)

@@ -66,3 +66,27 @@ def test_global_view_only_and_cli(scans, tmp_path, capsys):
     d = json.loads(out.read_text())
     assert d["caps_found"] == 12 and "new type ids" in capsys.readouterr().out
     assert main(["tuberack", "analyze", str(tmp_path / "missing")]) == 3
+
+
+def test_a_failed_scan_neither_creates_nor_changes_a_library(scans, table_only_frame, tmp_path):
+    """Issue 23: no rack in the global view -> non-ok status, and the library (a path or an open one) is not
+    touched: a missing file stays missing, an existing one keeps every byte."""
+    from cellsight.core.frame import save_frame
+
+    bad = tmp_path / "no_rack"
+    save_frame(table_only_frame, bad / "global")
+    missing = tmp_path / "new" / "lib.sqlite"
+    res = analyze_scan(bad, RackModel.standard(), missing)
+    assert res["status"] == "no_rack" and res["message"] and not any(map(any, res["occupancy"]))
+    assert not missing.exists()
+    lib = tmp_path / "lib.sqlite"
+    good = analyze_scan(scans[0] / "global", RackModel.standard(), lib)
+    assert good["status"] == "ok" and lib.is_file()
+    before = lib.read_bytes()
+    assert analyze_scan(bad, RackModel.standard(), lib)["status"] == "no_rack"
+    assert lib.read_bytes() == before
+    # An open library (opening one stamps its header, so compare its content): no type, no observation added.
+    with TypeLibrary(lib) as open_lib:
+        content = [(t.id, t.n_obs, t.prototype.tobytes()) for t in open_lib.types()]
+        assert analyze_scan(bad, RackModel.standard(), open_lib)["status"] == "no_rack"
+        assert [(t.id, t.n_obs, t.prototype.tobytes()) for t in open_lib.types()] == content

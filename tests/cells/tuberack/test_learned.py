@@ -151,5 +151,34 @@ def test_rgb_only_learned_through_depth_anything(d405_scans, rack, tmp_path):
     path = save_tiny_random(tmp_path / "da")
     f = d405_scans[0].frame
     res = estimate_occupancy(RGBDFrame(f.intrinsics, f.rgb), rack, "learned", depth_model=path)
-    # A random tiny network gives meaningless depth; the test covers the loading and plumbing.
-    assert res.status == "ok" and res.occupancy.shape == rack.shape
+    # A random tiny network gives meaningless depth; the test covers the loading and plumbing. Without a rack pose,
+    # one answer for every slot is reported as degenerate (issue 23), never as ok.
+    assert res.status in ("ok", "degenerate") and res.occupancy.shape == rack.shape and res.pose is None
+    if res.status == "ok":
+        assert 0 < res.occupancy.sum() < res.occupancy.size
+
+
+def test_degenerate_without_a_pose_but_ok_with_one(rack):
+    from cellsight.cells.tuberack.localize import RackPose
+    from cellsight.cells.tuberack.pipeline import _from_probabilities
+
+    for p in (0.9, 0.1):
+        prob = np.full(rack.shape, p)
+        res = _from_probabilities(rack, prob, None, "learned", {})
+        assert res.status == "degenerate" and not res.occupancy.any() and "cannot be trusted" in res.message
+        assert res.to_json()["status"] == "degenerate"
+        posed = _from_probabilities(rack, prob, RackPose("ok", T_camera_rack=np.eye(4)), "learned", {})
+        assert posed.status == "ok" and posed.occupancy.all() == (p > 0.5)
+    mixed = np.zeros(rack.shape)
+    mixed[0, 0] = 1
+    res = _from_probabilities(rack, mixed, None, "learned", {})
+    assert res.status == "ok" and res.occupancy.sum() == 1
+
+
+@requires_frame
+def test_whole_frame_method_on_sensor_depth(d405_scans, table_only_frame, rack):
+    res = estimate_occupancy(d405_scans[0].frame, rack, "frame")
+    assert res.status == "ok" and res.method == "frame" and res.pose is not None
+    assert (res.occupancy == d405_scans[0].occupancy).mean() >= 0.8
+    none = estimate_occupancy(table_only_frame, rack, "frame")
+    assert none.status == "no_rack" and not none.occupancy.any()

@@ -248,7 +248,7 @@ def test_to_json_of_no_rack_and_error_results(table_only_frame, d405_scans, rack
 
 
 def test_unknown_method_is_a_usage_error(d405_scans, rack):
-    assert set(METHODS) == {"geometric", "learned", "auto"}
+    assert set(METHODS) == {"geometric", "learned", "frame", "auto"}
     with pytest.raises(UsageError, match="nope"):
         estimate_occupancy(d405_scans[0].frame, rack, method="nope")
 

@@ -14,7 +14,7 @@ import numpy as np
 
 from cellsight.cells.depalletize.grasp import GraspConfig, GraspEstimate, estimate_grasp, up_from_handeye
 from cellsight.cells.depalletize.product import ProductModel, load_product
-from cellsight.cells.depalletize.verify import ShaftFit, verify_shaft
+from cellsight.cells.depalletize.verify import ShaftFit, depth_noise_m, verify_shaft
 from cellsight.core.frame import RGBDFrame
 from cellsight.core.instances import Instances
 from cellsight.segment.depth import get_segmenter
@@ -109,6 +109,12 @@ def _r(v: np.ndarray, nd: int) -> list[float] | None:
     return None if not np.all(np.isfinite(v)) else [round(float(x), nd) for x in v]
 
 
+def _box_window(box: np.ndarray, shape: tuple[int, int]) -> tuple[slice, slice]:
+    """Rows and columns of an instance's box (a pixel of margin): masked work on the box, not the whole frame."""
+    x0, y0, x1, y1 = (int(v) for v in np.round(box))
+    return slice(max(0, y0 - 1), min(shape[0], y1 + 2)), slice(max(0, x0 - 1), min(shape[1], x1 + 2))
+
+
 def _reject_reason(g: GraspEstimate, score: float, c: GraspConfig) -> str:
     if not g.ok:
         return g.reason
@@ -146,7 +152,10 @@ def plan_frame(frame: RGBDFrame, config: PlanConfig | None = None, T_robot_camer
             g = estimate_grasp(xyz, inst.masks[k], frame.intrinsics, up, config.grasp, inst.boxes_xyxy[k])
             ok, why, fit = True, "", None
             if product is not None:
-                ok, why, fit = verify_shaft(xyz[inst.masks[k]], up, product)
+                win = _box_window(inst.boxes_xyxy[k], inst.masks[k].shape)
+                m = inst.masks[k][win]
+                noise = depth_noise_m(frame.depth_m[win], m)
+                ok, why, fit = verify_shaft(xyz[win][m], up, product, noise)
             g.reason = why or _reject_reason(g, float(inst.scores[k]), config.grasp)
             grasps.append(g)
             fits.append(fit)

@@ -105,19 +105,66 @@ def detect_parts(model: PartsModel, frame: RGBDFrame, image: str, pixel_map: Any
     the taxonomy's (1-12, core.classes.PART_CLASSES), masks at the frame's resolution, 3-D centres where known:
     ``centers_camera_m`` (the frame's camera; RGB-D frame only), ``centers_world_m`` (needs the frame's
     T_world_camera, or the pixel map for the top frame). ``to_json()`` gives the predicate dicts."""
-    from cellsight.core.classes import PART_CLASSES
-
-    ids = np.array(sorted(PART_CLASSES), np.int64)
     inst = model.segmenter.segment(frame)
     if inst.masks is None:
         if len(inst):
             raise InputError(f"{model.folder}: the parts model gave instances without masks")
         inst = Instances.empty(*frame.intrinsics.shape)
     assert inst.masks is not None
+    return _to_parts(inst, frame, image, pixel_map)
+
+
+def _to_parts(inst: Instances, frame: RGBDFrame, image: str, pixel_map: Any = None) -> Parts:
+    """Model instances (class ids 0-11, masks at the frame's resolution) -> Parts, empty masks dropped."""
+    from cellsight.core.classes import PART_CLASSES
+
+    ids = np.array(sorted(PART_CLASSES), np.int64)
+    assert inst.masks is not None
     inst = inst[inst.masks.any(axis=(1, 2))]
     centers_px, areas, cam, world = part_centers(inst.masks, frame, pixel_map)
     data = {"centers_px": centers_px, "areas_px": areas, "centers_camera_m": cam, "centers_world_m": world}
     return Parts(Instances(inst.boxes_xyxy, inst.masks, inst.scores, ids[inst.class_ids], data), image)
+
+
+def pad_to_aspect(rgb: np.ndarray, aspect: float) -> tuple[np.ndarray, tuple[int, int]]:
+    """``rgb`` centred on a canvas of width / height ``aspect`` filled with the median colour of its border (the
+    background, in a photo of a drive), and the (x, y) offset of the photo in it. The model then sees the drive
+    undistorted: it was trained on 4:3 frames, which ``prepare`` resizes without padding."""
+    h, w = rgb.shape[:2]
+    W, H = (max(w, round(h * aspect)), h) if w / h < aspect else (w, max(h, round(w / aspect)))
+    if (W, H) == (w, h):
+        return rgb, (0, 0)
+    edge = np.concatenate([rgb[0], rgb[-1], rgb[:, 0], rgb[:, -1]])
+    canvas = np.empty((H, W, 3), np.uint8)
+    canvas[:] = np.median(edge, axis=0).astype(np.uint8)
+    x0, y0 = (W - w) // 2, (H - h) // 2
+    canvas[y0:y0 + h, x0:x0 + w] = rgb
+    return canvas, (x0, y0)
+
+
+def detect_parts_image(model: PartsModel, rgb: np.ndarray, image: str = "photo") -> Parts:
+    """Parts in a plain (H, W, 3) uint8 RGB image of any size (rgb models only): padded to the model's aspect ratio
+    (``pad_to_aspect``), resized to its input as for a frame, masks decoded at the photo's resolution and cut back
+    to it. No 3-D centres (no camera)."""
+    from cellsight.core.camera import CameraIntrinsics
+
+    if model.variant != "rgb":
+        raise InputError(f"{model.folder}: a {model.variant} parts model needs depth; a plain photo has none "
+                         "(use an rgb model, e.g. the shipped parts_rgb)")
+    h, w = rgb.shape[:2]
+    iw, ih = model.segmenter.config.input_size
+    canvas, (x0, y0) = pad_to_aspect(rgb, iw / ih)
+    big = RGBDFrame(CameraIntrinsics.from_fov(canvas.shape[1], canvas.shape[0], 50.0), rgb=canvas)
+    inst = model.segmenter.segment(big)
+    if inst.masks is None or not len(inst):
+        inst = Instances.empty(h, w)
+    else:
+        boxes = inst.boxes_xyxy - np.array([x0, y0, x0, y0], np.float32)
+        boxes[:, [0, 2]] = boxes[:, [0, 2]].clip(0, w)
+        boxes[:, [1, 3]] = boxes[:, [1, 3]].clip(0, h)
+        inst = Instances(boxes, masks=inst.masks[:, y0:y0 + h, x0:x0 + w], scores=inst.scores,
+                         class_ids=inst.class_ids)
+    return _to_parts(inst, RGBDFrame(CameraIntrinsics.from_fov(w, h, 50.0), rgb=rgb), image)
 
 
 def cached_parts_model(folder: str | Path) -> PartsModel:

@@ -30,6 +30,7 @@ from cellsight.segment.metrics import circle_iou
 CROP = 32          # classifier input, pixels (48 was tried: 97.7 % vs 98.4 % on validation)
 CROP_SCALE = 2.4   # crop side = CROP_SCALE x the candidate diameter (context around the head)
 MODEL_DIR = Path(__file__).resolve().parents[2] / "models" / "screws"
+CLASSIFY_BATCH = 1024  # crops per classifier run (activations of ~0.13 MB per crop)
 
 
 @dataclass(frozen=True)
@@ -62,13 +63,26 @@ def preprocess(rgb: np.ndarray, config: ScrewConfig) -> np.ndarray:
     return cv2.GaussianBlur(g, (0, 0), config.blur_sigma)
 
 
-def radius_range(K: CameraIntrinsics | None, z_m: float | None, config: ScrewConfig) -> tuple[float, float]:
-    """Expected head radius range in pixels: from the head size in mm at distance ``z_m`` when known."""
-    if K is None or z_m is None or not np.isfinite(z_m) or z_m <= 0:
-        return config.radius_px
-    f = (K.fx + K.fy) / 2
+def radius_range(K: CameraIntrinsics | None, z_m: float | None, config: ScrewConfig,
+                 px_per_mm: float | None = None) -> tuple[float, float]:
+    """Expected head radius range in pixels: from the head size in mm at distance ``z_m`` when known, else at the
+    pixel scale ``px_per_mm`` (e.g. from the drive's outline, ``localize.py``), else ``config.radius_px``.
+    InputError when the scale puts every head below 2 px or beyond half the image (an implausible depth or
+    distance)."""
     lo, hi = config.head_diameter_mm
-    return max(2.0, 0.8 * lo / 2000 * f / z_m), 1.25 * hi / 2000 * f / z_m
+    if K is not None and z_m is not None and np.isfinite(z_m) and z_m > 0:
+        f = (K.fx + K.fy) / 2
+        s = f / (z_m * 1000)
+        r = max(2.0, 0.8 * lo / 2000 * f / z_m), 1.25 * hi / 2000 * f / z_m
+    elif px_per_mm is not None and np.isfinite(px_per_mm) and px_per_mm > 0:
+        s = px_per_mm
+        r = max(2.0, 0.8 * lo / 2 * s), 1.25 * hi / 2 * s
+    else:
+        return config.radius_px
+    if r[1] < r[0] or (K is not None and r[0] > max(K.width, K.height) / 2):
+        raise InputError(f"the scale ({s:.3g} px per mm) gives screw heads of {r[0]:.2g}-{r[1]:.2g} px radius: "
+                         "check the depth scale or --distance-m")
+    return r
 
 
 def hough_candidates(gray: np.ndarray, r: tuple[float, float], config: ScrewConfig) -> np.ndarray:
@@ -179,6 +193,8 @@ class ScrewClassifier:
     def __call__(self, x: np.ndarray) -> np.ndarray:
         if len(x) == 0:
             return np.zeros(0, np.float32)
+        if len(x) > CLASSIFY_BATCH:  # bounded memory on images with thousands of candidates (noise, textures)
+            return np.concatenate([self(x[i:i + CLASSIFY_BATCH]) for i in range(0, len(x), CLASSIFY_BATCH)])
         x = normalise_crops(x)
         probs = [1 / (1 + np.exp(-m.run(x).reshape(-1))) for m in self.models]
         return (self.weights[0] * probs[0] + self.weights[1] * probs[1]).astype(np.float32)
@@ -220,15 +236,16 @@ def all_candidates(rgb: np.ndarray, r: tuple[float, float], config: ScrewConfig,
 
 def detect_screws(rgb: np.ndarray, K: CameraIntrinsics | None = None, depth_m: np.ndarray | None = None,
                   z_m: float | None = None, config: ScrewConfig | None = None, sources: str = "all",
-                  classify: bool = True) -> Screws:
+                  classify: bool = True, px_per_mm: float | None = None) -> Screws:
     """Screws in an RGB image. ``depth_m`` (registered) or ``z_m`` (camera distance) give the scale; with
     depth each screw also gets its 3-D centre and head diameter. ``sources`` "hough" | "all"; ``classify=False``
-    returns the raw candidates scored by their source (the paper's Hough-only baseline)."""
+    returns the raw candidates scored by their source (the paper's Hough-only baseline). Without depth or a
+    distance, ``px_per_mm`` (the drive outline's scale) sets the head-size range."""
     config = config or ScrewConfig()
     if depth_m is not None and z_m is None:
         ok = np.isfinite(depth_m) & (depth_m > 0)
         z_m = float(np.median(depth_m[ok])) if ok.any() else None
-    r = radius_range(K, z_m, config)
+    r = radius_range(K, z_m, config, px_per_mm)
     c, hm = all_candidates(rgb, r, config, sources, expand=classify)
     if classify:
         clf = get_classifier(config)

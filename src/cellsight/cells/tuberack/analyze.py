@@ -14,6 +14,7 @@ import numpy as np
 from cellsight.cells.tuberack.cap_result import Cap, Caps
 from cellsight.cells.tuberack.caps import CapConfig, extract_caps
 from cellsight.cells.tuberack.features import FEATURE_VERSION, cap_features, clipped_fraction, plate_colour, view_gains
+from cellsight.cells.tuberack.occupancy import empty_result
 from cellsight.cells.tuberack.pipeline import estimate_occupancy
 from cellsight.core.errors import InputError
 from cellsight.core.frame import RGBDFrame, load_frame
@@ -113,16 +114,50 @@ def measure_caps(g: RGBDFrame, views: list[tuple[str, RGBDFrame]], rack: RackMod
     return out
 
 
-def analyze_scan(path: str | os.PathLike[str], rack: RackModel, library: TypeLibrary | None = None,
+def _record_types(library: TypeLibrary, keys: list[tuple[int, int]], F: np.ndarray, scan_id: str,
+                  config: AnalyzeConfig) -> tuple[dict[tuple[int, int], int | None], set[int], dict[int, str | None]]:
+    """Open-set assignment of the features ``F`` (one row per slot in ``keys``) against the library and one
+    transaction that records them: (type id per slot, ids of the types this scan created, names of all types)."""
+    library.check_features(FEATURE_VERSION)
+    ids: dict[tuple[int, int], int | None] = {k: None for k in keys}
+    new_ids: set[int] = set()
+    if keys:
+        known = [t for t in library.types() if t.prototype.size == F.shape[1]]
+        j, groups = assign(F, np.array([t.prototype for t in known]).reshape(len(known), F.shape[1]),
+                           np.array([t.spread for t in known]), config.openset)
+        obs = [Observation(k[0], k[1], F[i], type_id=known[j[i]].id if j[i] >= 0 else None, group=int(groups[i]))
+               for i, k in enumerate(keys)]
+        before = {t.id for t in library.types()}
+        ids = dict(library.record_scan(scan_id, obs))
+        new_ids = set(ids.values()) - before
+    return ids, new_ids, {t.id: t.name for t in library.types()}
+
+
+def _untrusted(result: dict[str, Any], occ: Any, rack: RackModel) -> bool:
+    """Is the occupancy unfit to build on? A non-ok status, or an ok one without a rack pose (the whole-frame
+    model on an RGB-only frame): caps and types need the pose, so that result becomes ``no_rack`` here."""
+    if occ.status != "ok":
+        return True
+    if occ.pose is None or occ.pose.T_camera_rack is None:
+        result.update(empty_result(rack, "no_rack", f"the {occ.method} method gave no rack pose; cap measurements "
+                                   "and tube types need one (a frame with depth)").to_json(), method=occ.method)
+        return True
+    return False
+
+
+def analyze_scan(path: str | os.PathLike[str], rack: RackModel,
+                 library: TypeLibrary | str | os.PathLike[str] | None = None,
                  scan_id: str | None = None, config: AnalyzeConfig = AnalyzeConfig()) -> dict[str, Any]:
-    """Occupancy + cap measurements + tube types for a scan; updates ``library`` (one transaction) when given."""
+    """Occupancy + cap measurements + tube types for a scan; updates ``library`` (one transaction) when given.
+
+    ``library``: an open ``TypeLibrary`` or the path of one. Either is touched only after the scan has given a
+    trustworthy result (``status`` ok with a rack pose) and every cap has been measured: a path is opened (and
+    created when missing) only then, so a failed scan neither creates nor changes a library."""
     t0 = time.perf_counter()
-    if library is not None:
-        library.check_features(FEATURE_VERSION)
     g, views = load_scan(path)
     occ = estimate_occupancy(g, rack, config.method)
     result = occ.to_json()
-    if occ.status != "ok" or occ.pose is None:
+    if _untrusted(result, occ, rack):
         return result
     T_world_cam = g.T_world_camera if g.T_world_camera is not None else np.eye(4)
     T_world_rack = T_world_cam @ occ.pose.T_camera_rack
@@ -141,16 +176,14 @@ def analyze_scan(path: str | os.PathLike[str], rack: RackModel, library: TypeLib
     F = np.array([caps[k][1] for k in keys], np.float32).reshape(len(keys), -1)
     ids: dict[tuple[int, int], int | None] = {k: None for k in keys}
     new_ids: set[int] = set()
-    if library is not None and keys:
-        known = [t for t in library.types() if t.prototype.size == F.shape[1]]
-        j, groups = assign(F, np.array([t.prototype for t in known]).reshape(len(known), F.shape[1]),
-                           np.array([t.spread for t in known]), config.openset)
-        obs = [Observation(k[0], k[1], F[i], type_id=known[j[i]].id if j[i] >= 0 else None, group=int(groups[i]))
-               for i, k in enumerate(keys)]
-        before = {t.id for t in library.types()}
-        ids = dict(library.record_scan(scan_id or str(Path(path).resolve()), obs))
-        new_ids = set(ids.values()) - before
-    names = {t.id: t.name for t in library.types()} if library is not None else {}
+    names: dict[int, str | None] = {}
+    if library is not None:
+        sid = scan_id or str(Path(path).resolve())
+        if isinstance(library, TypeLibrary):
+            ids, new_ids, names = _record_types(library, keys, F, sid, config)
+        else:
+            with TypeLibrary(library) as lib:
+                ids, new_ids, names = _record_types(lib, keys, F, sid, config)
     for s in result["slots"]:
         k = (s["row"], s["col"])
         if k in caps:

@@ -41,6 +41,10 @@ class LocalizeConfig:
     min_outline_ratio: float = 0.92  # measured footprint / rack size, each side; shorter = clipped: no pose
     footprint_depth_m: float = 0.02  # points less than this below the plate belong to the rack's footprint
     min_plate_points: int = 300  # a black rack under passive stereo keeps only ~15 % of its plate pixels
+    # ... which for a small rack (a 2 x 4 holder has a third of a 5 x 10's plate) can be fewer than 300 samples:
+    # then a third of that share of its expected plate samples suffices (``plate_points_needed``), never < 60.
+    min_plate_share: float = 0.05
+    min_plate_points_floor: int = 60
 
 
 @dataclass
@@ -112,13 +116,30 @@ def _plate_template(rack: RackModel, shape: tuple[int, int], center_px: tuple[fl
     return img
 
 
-def fit_plate_plane(pts: np.ndarray, rack: RackModel, config: LocalizeConfig = LocalizeConfig()) -> Plane:
+def plate_points_needed(rack: RackModel, distance_m: float, fx: float, config: LocalizeConfig = LocalizeConfig()
+                        ) -> int:
+    """Plate points (of the ``config.stride``-subsampled cloud) that make the plate plane: ``min_plate_points``, or
+    ``min_plate_share`` of the samples the plate's solid area (footprint less the holes) gives at ``distance_m``
+    from a camera of focal length ``fx`` px when that is fewer (a small rack), but at least
+    ``min_plate_points_floor``. The standard 5 x 10 rack gives ~7 500 samples from 0.27 m: 300 is the rule there."""
+    holes_mm2 = rack.rows * rack.cols * math.pi * (rack.slot_diameter_mm / 2) ** 2
+    solid_mm2 = max(rack.size_mm[0] * rack.size_mm[1] - holes_mm2, 0.0)
+    sample_mm2 = (1000 * distance_m * config.stride / fx) ** 2
+    share = config.min_plate_share * solid_mm2 / max(sample_mm2, 1e-12)
+    return int(max(config.min_plate_points_floor, min(config.min_plate_points, share)))
+
+
+def fit_plate_plane(pts: np.ndarray, rack: RackModel, config: LocalizeConfig = LocalizeConfig(),
+                    min_points: int | None = None) -> Plane:
     """The rack's top plate in (N, 3) camera points: a first RANSAC plane (the table, or the plate itself when the
-    table is out of view), then a plane through the points ``rack.top_height_mm`` above it. Raises NoDataError."""
+    table is out of view), then a plane through the points ``rack.top_height_mm`` above it when there are at least
+    ``min_points`` of them (default ``config.min_plate_points``; see ``plate_points_needed``). Raises
+    NoDataError."""
     top = rack.top_height_mm / 1000
+    need = config.min_plate_points if min_points is None else min_points
     plane1 = fit_plane(pts, config.plane_threshold_m, config.plane_iterations, max_points=config.plane_max_points)
     cand = np.abs(plane1.distance(pts) - top) < config.top_tolerance_m
-    if cand.sum() >= config.min_plate_points:
+    if cand.sum() >= need:
         plate_pts = pts[cand]  # plane1 is the table, the plate floats top_height above it
     else:
         plate_pts = pts[plane1.inliers]  # plane1 may be the plate itself (table out of view)
@@ -256,7 +277,8 @@ def localize_rack(frame: RGBDFrame, rack: RackModel, config: LocalizeConfig = Lo
     if len(pts) < config.min_plate_points:
         return RackPose("no_rack", f"only {len(pts)} valid depth points")
     try:
-        plate = fit_plate_plane(pts, rack, config)
+        need = plate_points_needed(rack, float(np.median(pts[:, 2])), frame.intrinsics.fx, config)
+        plate = fit_plate_plane(pts, rack, config, need)
     except NoDataError as e:
         return RackPose("no_rack", str(e))
     axes = plate_axes(plate)

@@ -43,6 +43,10 @@ class OccupancyConfig:
     min_tube_diameter_mm: float = 12.0  # thinnest tube the rack is used with (sets the largest lean)
     assign_margin_mm: float = 1.5
     cap_margin_m: float = 0.0015  # a cap's points lie within its plateau's equivalent radius plus this
+    # ... and that radius is at least the thinnest tube's cap's (a 12 mm tube has a 14 mm cap): a plateau can keep
+    # much less than the cap (only the knob of a raised cap, a top half hidden), and the rest of that cap, leaning
+    # into a neighbour's well, is no evidence of a tube there (at a 19.5 mm pitch it reached 8 mm into the well)
+    min_cap_diameter_mm: float = 14.0
     cap_skirt_m: float = 0.02  # ... and at most this far below its top (cap height + perspective on its side)
     well_evidence_mm2: float = 6.0  # tube surface seen inside the well when the cap itself is hidden
     empty_well_mm2: float = 40.0  # floor of an empty well seen at least this much -> confidently empty
@@ -71,7 +75,8 @@ class SlotResult:
 
 @dataclass
 class OccupancyResult:
-    """``status`` "ok" | "no_rack" | "error"; ``occupancy`` (rows, cols) bool; ``slots`` row-major."""
+    """``status`` "ok" | "no_rack" | "degenerate" | "error" (see ``pipeline``); ``occupancy`` (rows, cols) bool;
+    ``slots`` row-major."""
 
     status: str
     rows: int
@@ -161,7 +166,7 @@ def occupancy_geometric(frame: RGBDFrame, rack: RackModel, config: OccupancyConf
     unexplained = above.copy()
     if assigned:
         A = np.array(list(assigned.values()))
-        r_eq = np.sqrt(A[:, 3] / math.pi) / 1000 + config.cap_margin_m
+        r_eq = np.maximum(np.sqrt(A[:, 3] / math.pi), config.min_cap_diameter_mm / 2) / 1000 + config.cap_margin_m
         ai = np.flatnonzero(above)
         dist, k = cKDTree(A[:, :2]).query(P[ai, :2])
         unexplained[ai[(dist < r_eq[k]) & (P[ai, 2] > A[k, 2] - config.cap_skirt_m)]] = False

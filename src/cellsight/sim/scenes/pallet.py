@@ -222,12 +222,14 @@ class PalletScene:
         K = get_sensor(self.config.sensor).default_intrinsics()
         return K if self.config.image_scale == 1.0 else K.scaled(self.config.image_scale)
 
-    def view(self, station: int) -> View:
-        """Camera at gantry ``station``, ``camera_height_m`` above the current top layer, looking down."""
+    def view(self, station: int, top_z_m: float | None = None) -> View:
+        """Camera at gantry ``station``, ``camera_height_m`` above the current top layer (or above ``top_z_m``, world
+        z, where the lift was set from a measurement), looking down."""
         c = self.config
         if not 0 <= station < len(c.stations_y_m):
             raise UsageError(f"station {station} does not exist (0..{len(c.stations_y_m) - 1})")
-        T = make_transform(self.R_mount, [0.0, c.stations_y_m[station], self.top_z() + c.camera_height_m])
+        top = self.top_z() if top_z_m is None else top_z_m
+        T = make_transform(self.R_mount, [0.0, c.stations_y_m[station], top + c.camera_height_m])
         return View(f"station{station}", self.intrinsics(), T)
 
     def T_robot_camera(self, view: View) -> np.ndarray:

@@ -324,7 +324,8 @@ def make_tuberack_scene(seed: int, index: int, config: TubeRackConfig | None = N
     rng = _rng(seed, index, _SCENE)
     catalogue = get_types(list(config.type_names) if config.type_names else None)
     n_slots = rack.rows * rack.cols
-    n_tubes = int(rng.integers(config.tubes[0], min(config.tubes[1], n_slots) + 1))
+    hi = min(config.tubes[1], n_slots)  # a small rack holds fewer tubes than the default 10..50
+    n_tubes = int(rng.integers(min(config.tubes[0], hi), hi + 1))
     if config.types[0] > len(catalogue):
         raise UsageError(f"asked for at least {config.types[0]} tube types but only {len(catalogue)} are available")
     n_types = int(rng.integers(config.types[0], min(config.types[1], len(catalogue)) + 1))
