@@ -14,7 +14,7 @@ from cellsight.cells.disassembly.screws import ScrewConfig, Screws
 from cellsight.cli.main import main
 from cellsight.segment.metrics import circle_precision_recall
 from cellsight.sim.scenes.hdd import HddConfig, write_hdd_scene
-from cellsight.sim.screw_data import load_top
+from cellsight.train.screw_data import load_top
 
 
 def run(capsys, argv):

@@ -32,7 +32,7 @@ from cellsight.cells.disassembly.screws import (
     work_distance_m,
 )
 from cellsight.segment.metrics import circle_ap50, circle_precision_recall
-from cellsight.sim.screw_data import SCREW_STAGES, load_top
+from cellsight.train.screw_data import SCREW_STAGES, load_top
 
 EVAL_SEED = 340_000  # fresh: 330_000 was looked at while fixing the scale hypotheses
 FULL = "all candidates (hough + blobs + heatmap) + cnn ensemble (ours)"

@@ -20,7 +20,7 @@ import numpy as np
 
 from cellsight.cells.disassembly.screw_centers import R_REF
 from cellsight.cells.disassembly.screws import CROP, CROP_SCALE, normalise_crops
-from cellsight.sim.screw_data import labelled_candidates
+from cellsight.train.screw_data import labelled_candidates
 
 TRAIN_SEED, VAL_SEED = 310_000, 320_000
 #: Stages with screws or screw-like artefacts, weighted toward the screw stages.
@@ -83,7 +83,7 @@ def center_targets(scene: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray, flo
     screw nor background), GT (N, 3) in input pixels, and the scale."""
     from cellsight.cells.disassembly.screw_centers import STRIDE, input_scale, net_input, to_cell
     from cellsight.cells.disassembly.screws import ScrewConfig, radius_range, work_distance_m
-    from cellsight.sim.screw_data import gt_screws_px, load_top
+    from cellsight.train.screw_data import gt_screws_px, load_top
 
     f, gt, vis = load_top(scene)
     s = input_scale(radius_range(f.intrinsics, work_distance_m(f), ScrewConfig()))
@@ -255,7 +255,7 @@ def choose_center_weight(model_dir: Path, scenes: list[Path], weights: tuple[flo
     (ties go to the smaller share; the classifier keeps at least 0.1 of the vote)."""
     from cellsight.cells.disassembly.screws import ScrewConfig, detect_screws, work_distance_m
     from cellsight.segment.metrics import circle_ap50
-    from cellsight.sim.screw_data import load_top
+    from cellsight.train.screw_data import load_top
 
     data = [load_top(p) for p in scenes]
     gts = [g for _, _, g in data]

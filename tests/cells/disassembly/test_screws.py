@@ -14,7 +14,7 @@ from cellsight.core.camera import CameraIntrinsics
 from cellsight.core.errors import InputError
 from cellsight.segment.metrics import circle_ap50, circle_precision_recall
 from cellsight.sim.scenes.hdd import HddConfig, write_hdd_scene
-from cellsight.sim.screw_data import load_top
+from cellsight.train.screw_data import load_top
 
 MODELS = (S.MODEL_DIR / "screw_cnn_a.onnx").is_file() and (S.MODEL_DIR / "screw_cnn_b.onnx").is_file()
 

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from functools import lru_cache
 from pathlib import Path
 from typing import Any
 
@@ -135,12 +136,18 @@ class ProductModel:
 
     @classmethod
     def shipped(cls, name: str) -> ProductModel:
-        """``camshaft_short`` / ``camshaft_medium`` / ``camshaft_long`` (the simulator's three length classes)."""
-        p = PRODUCTS_DIR / f"{name}.yaml"
-        if not p.is_file():
-            names = ", ".join(sorted(q.stem for q in PRODUCTS_DIR.glob("*.yaml")))
-            raise ConfigError(f"no shipped product {name!r}; choose one of {names} or give a product.yaml")
-        return cls.from_yaml(p)
+        """``camshaft_short`` / ``camshaft_medium`` / ``camshaft_long`` (the simulator's three length classes) or
+        ``camshaft_any``; read once per process (the planner asks for the default on every frame)."""
+        return _shipped(name)
+
+
+@lru_cache(maxsize=8)
+def _shipped(name: str) -> ProductModel:
+    p = PRODUCTS_DIR / f"{name}.yaml"
+    if not p.is_file():
+        names = ", ".join(sorted(q.stem for q in PRODUCTS_DIR.glob("*.yaml")))
+        raise ConfigError(f"no shipped product {name!r}; choose one of {names} or give a product.yaml")
+    return ProductModel.from_yaml(p)
 
 
 def load_product(spec: str | Path | None) -> ProductModel:
