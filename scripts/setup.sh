@@ -2,7 +2,8 @@
 # Builds the project environment in .venv/ (idempotent). Usage: scripts/setup.sh [--train|--test]
 #   (none)   the core + dev tools: enough for `make demo`
 #   --train  also PyTorch (CPU wheel torch==2.13.0 when it is available locally) and ONNX, for training/export
-#   --test   --train plus the `depth` extra (transformers), so the tests cover export parity and model loaders
+#   --test   --train plus the `depth` extra (transformers), so the tests cover export parity and model loaders,
+#            the service / viz / dist / ros extras, and Debian's chromium + chromium-driver for the operator-page test
 set -euo pipefail
 cd "$(dirname "$0")/.."
 VENV=.venv
@@ -27,6 +28,16 @@ if ! ldconfig -p 2>/dev/null | grep -q 'libusb-1.0.so.0'; then
   fi
 fi
 
+# The operator-page test drives the system browser (never a downloaded one).
+if [ "${1:-}" = "--test" ] && ! { command -v chromium >/dev/null 2>&1 && command -v chromedriver >/dev/null 2>&1; }; then
+  if [ "$(id -u)" = "0" ] && command -v apt-get >/dev/null 2>&1; then
+    echo "setup: installing chromium + chromium-driver (browser test of the operator page)"
+    apt-get install -y -q chromium chromium-driver >/dev/null 2>&1 || { apt-get update -q >/dev/null && apt-get install -y -q chromium chromium-driver >/dev/null; } || echo "setup: chromium not installed; the browser test will be skipped" >&2
+  else
+    echo "setup: no chromium/chromedriver (sudo apt-get install chromium chromium-driver); the browser test will be skipped" >&2
+  fi
+fi
+
 if [ ! -x "$VENV/bin/python" ]; then
   echo "setup: creating $VENV with $PY"
   "$PY" -m venv "$VENV"
@@ -36,7 +47,7 @@ if [ "${1:-}" = "--train" ] || [ "${1:-}" = "--test" ]; then
   # The CPU build lies on this machine's disk; a plain 'torch' would pull a multi-GB CUDA build.
   "$VENV/bin/python" -m pip install -q "torch==2.13.0" || "$VENV/bin/python" -m pip install -q "torch>=2.4"
   extras="dev,train"
-  [ "${1:-}" = "--test" ] && extras="dev,train,depth"
+  [ "${1:-}" = "--test" ] && extras="dev,train,depth,service,viz,dist,ros"
   "$VENV/bin/python" -m pip install -q -e ".[$extras]"
 else
   "$VENV/bin/python" -m pip install -q -e ".[dev]"

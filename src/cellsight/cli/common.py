@@ -162,18 +162,27 @@ def progress(items: Iterable[T], total: int, description: str) -> Iterator[T]:
             bar.advance(task)
 
 
-def run_jobs(fn: Callable[[Any], Any], jobs: list[Any], workers: int, description: str) -> None:
-    """Run ``fn(job)`` for every job with a progress bar, in ``workers`` processes when more than one ('spawn':
-    Open3D's thread pool does not survive fork safely). ``fn`` must be a module-level function."""
-    import os
-    from concurrent.futures import ProcessPoolExecutor, as_completed
-    from multiprocessing import get_context
+def run_jobs(fn: Callable[[Any], Any], jobs: list[Any], workers: int, description: str,
+             ray: str | None = None, folders: bool = False) -> list[Any]:
+    """Run ``fn(job)`` for every job with a progress bar and return the results in job order: in this process, in
+    ``workers`` spawned processes, or as Ray tasks when ``ray`` is ``local`` or a cluster address (``--ray``; see
+    ``cellsight.dist.jobs.map_jobs``). ``folders``: each job's first element is the folder it writes; with Ray the
+    files are written here (``cellsight.dist.files``), so no shared file system is needed. ``fn`` must be a
+    module-level function."""
+    from cellsight.dist.files import map_folder_jobs
+    from cellsight.dist.jobs import map_jobs
+
+    def run(on_done: Callable[[int, Any], None] | None) -> list[Any]:
+        if folders:
+            return map_folder_jobs(fn, jobs, workers=workers, ray=ray, on_done=on_done)
+        return map_jobs(fn, jobs, workers=workers, ray=ray, on_done=on_done)
 
     n = len(jobs)
-    if workers == 1 or n <= 1:
-        for _ in progress((fn(j) for j in jobs), n, description):
-            pass
-        return
-    with ProcessPoolExecutor(min(workers, os.cpu_count() or 1, n), mp_context=get_context("spawn")) as ex:
-        for f in progress(as_completed([ex.submit(fn, j) for j in jobs]), n, description):
-            f.result()
+    if state.QUIET or n == 0:
+        return run(None)
+    with Progress(
+        TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn(),
+        console=Console(stderr=True), transient=True,
+    ) as bar:
+        task = bar.add_task(description, total=n)
+        return run(lambda _i, _r: bar.advance(task))

@@ -45,7 +45,8 @@ def plan(
 
     Every candidate is checked in 3-D against the product (cylinder fit: radius, length, straightness, tilt); a
     frame without the product in view gives status no_parts and an empty pick order (exit 0)."""
-    from cellsight.cells.depalletize import GraspConfig, PlanConfig, load_handeye, plan_frame
+    from cellsight.cells.depalletize import load_handeye, plan_frame
+    from cellsight.cells.depalletize.pipeline import plan_config
     from cellsight.cells.depalletize.product import load_product
     from cellsight.core.frame import load_frame
 
@@ -54,13 +55,9 @@ def plan(
     prod = load_product(product)
     T = load_handeye(handeye) if handeye is not None else None
     frame = load_frame(frame_dir)
-    if diameter_mm is None:
-        diameter_mm = 2000 * prod.nominal_radius_m if product is not None else 44.0
-    if part_length_mm is None and product is not None and prod.length_mm[0] == prod.length_mm[1]:
-        part_length_mm = prod.length_mm[0]  # one product length: shafts with a hidden end are completed
-    gcfg = GraspConfig(radius_m=diameter_mm / 2000,
-                       part_length_m=None if part_length_mm is None else part_length_mm / 1000)
-    res = plan_frame(frame, PlanConfig(segmenter=segmenter, grasp=gcfg, product=prod), T)
+    cfg = plan_config(prod, product_given=product is not None, diameter_mm=diameter_mm,
+                      part_length_mm=part_length_mm, segmenter=segmenter)
+    res = plan_frame(frame, cfg, T)
     data = res.to_json()
     data["frame"] = str(frame_dir)
     write_json(data, out)

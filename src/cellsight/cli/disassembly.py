@@ -135,11 +135,9 @@ def screws(
 ) -> None:
     """Screw heads: circle candidates classified by the CNN ensemble (sizes in mm need depth, a distance, or the
     drive's outline in view)."""
-    import cv2
-    import numpy as np
-
     from cellsight.cells.disassembly.photo import is_photo, read_photo
-    from cellsight.cells.disassembly.screws import detect_screws, work_distance_m
+    from cellsight.cells.disassembly.screws import work_distance_m
+    from cellsight.cells.disassembly.screws_image import find_image_screws, screws_overlay
     from cellsight.core.frame import load_frame
 
     if sources not in ("all", "hough"):
@@ -161,33 +159,14 @@ def screws(
 
         K = CameraIntrinsics.from_fov(rgb.shape[1], rgb.shape[0], 50.0)
         say("note: no intrinsics for a plain image; assuming a 50 deg horizontal field of view for --distance-m")
-    doc_extra: dict[str, Any] = {}
-    px_per_mm = None
-    if depth is None and z is None:  # no scale from the camera: the drive's outline, when it is in view
-        from cellsight.cells.disassembly.localize import locate_drive
-
-        drive = locate_drive(rgb, loc_cfg)
-        px_per_mm = drive.scale_px_per_mm
-        doc_extra = {"scale_px_per_mm": None if px_per_mm is None else round(px_per_mm, 5),
-                     "scale_source": "drive_outline" if drive.found else None, "drive": drive.to_json()}
-    det = detect_screws(rgb, K, depth_m=depth, z_m=z, sources=sources, px_per_mm=px_per_mm)
-    screws_json = det.to_json()
-    if px_per_mm is not None:
-        for d, r in zip(screws_json, det.radii_px):
-            d["diameter_mm"] = round(float(2 * r / px_per_mm), 2)
-    status = "no_drive" if doc_extra and px_per_mm is None else "ok"
-    write_json({"status": status, "screws": screws_json, "image_size": [rgb.shape[1], rgb.shape[0]], **doc_extra},
-               out)
+    res = find_image_screws(rgb, K, depth, z, sources, loc_cfg)
+    write_json(res.doc, out)
     if overlay is not None:
         from cellsight.cells.disassembly.overlay import write_overlay
 
-        img = rgb.copy()
-        for (u, v), r, sc in zip(det.centers_px, det.radii_px, det.scores):
-            cv2.circle(img, (int(round(u)), int(round(v))), int(round(r)), (40, 230, 60), 2, cv2.LINE_AA)
-            cv2.putText(img, f"{sc:.2f}", (int(u + r), int(v - r)), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (40, 230, 60), 1)
-        write_overlay(np.asarray(img), overlay)
-    note = "" if status == "ok" else " (no drive outline in view: pixel sizes only, default head-size range)"
-    say(f"{len(det)} screw(s){note}; wrote {out}")
+        write_overlay(screws_overlay(rgb, res.screws), overlay)
+    note = "" if res.doc["status"] == "ok" else " (no drive outline in view: pixel sizes only, default head-size range)"
+    say(f"{len(res.screws)} screw(s){note}; wrote {out}")
 
 
 @app.command("parts")

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Any
 
 import typer
 
@@ -10,6 +11,14 @@ from cellsight.cli.common import output_dir, output_errors, run_jobs, say
 from cellsight.core.errors import UsageError
 
 app = typer.Typer(help="Render simulated RGB-D scenes with ground truth.", no_args_is_help=True)
+
+#: ``--ray`` on every command whose scenes / trials are independent jobs (sim, bench, train); docs/ray.md.
+RAY_HELP = "Run the jobs as Ray tasks: local (a local cluster) or a cluster ADDRESS (ray://host:10001 or auto)."
+
+
+def ray_option() -> Any:
+    """The ``--ray`` option (default: no Ray)."""
+    return typer.Option(None, "--ray", metavar="local|ADDRESS", help=RAY_HELP)
 
 
 def parse_range(text: str, name: str, lo: int = 0, hi: int | None = None) -> tuple[int, int]:
@@ -46,6 +55,7 @@ def tuberack(
     rack_yaml: Path | None = typer.Option(None, "--rack", help="rack.yaml (default: the standard 5x10 rack)."),
     workers: int = typer.Option(1, "--workers", min=1, help="Parallel worker processes."),
     start: int = typer.Option(0, "--start", min=0, help="Index of the first scene (to split runs across machines)."),
+    ray: str | None = ray_option(),
 ) -> None:
     """Tube-rack scans: global view, optional local views, rack.yaml and gt.json per scene."""
     from cellsight.core.rack import RackModel
@@ -67,8 +77,9 @@ def tuberack(
     output_dir(out, inputs=[rack_yaml])
     jobs = [(out / f"scene_{i:05d}", seed, i, cfg, rack, local_views) for i in range(start, start + n)]
     with output_errors(out):
-        run_jobs(_one_scan, jobs, workers, "rendering tube racks")
-    say(f"wrote {n} tube-rack scan(s) to {out} (sensor {sensor}{', with local views' if local_views else ''})")
+        run_jobs(_one_scan, jobs, workers, "rendering tube racks", ray=ray, folders=True)
+    via = f", Ray {ray}" if ray else ""
+    say(f"wrote {n} tube-rack scan(s) to {out} (sensor {sensor}{', with local views' if local_views else ''}{via})")
 
 
 @app.command("handeye")

@@ -156,3 +156,31 @@ def save_intrinsics(K: CameraIntrinsics, path: str | os.PathLike[str], fmt: str 
     is_yaml = p.suffix.lower() in (".yaml", ".yml")
     p.write_text(yaml.safe_dump(d, sort_keys=False) if is_yaml else json.dumps(d, indent=1))
     return p
+
+
+#: CameraInfo distortion models whose ``d`` is OpenCV's standard coefficient list (what camera.json holds).
+OPENCV_DISTORTION_MODELS = ("plumb_bob", "rational_polynomial")
+
+
+def from_camera_info_msg(width: Any, height: Any, k: Any, d: Any, distortion_model: str = "plumb_bob",
+                         source: str = "CameraInfo") -> CameraIntrinsics:
+    """Intrinsics from a CameraInfo message's fields (ROS 1 ``K``/``D`` or ROS 2 ``k``/``d``, passed here by value):
+    ``k`` the row-major 3x3 K, ``d`` the coefficients of ``distortion_model``. All-zero ``d`` means no distortion.
+    ConfigError "<source>: ..." for a non-pinhole K (skew, projective last row), an uncalibrated camera (K all
+    zero) or a distortion model other than plumb_bob / rational_polynomial with non-zero coefficients."""
+    w, h = read_int(width, "width", source, 1), read_int(height, "height", source, 1)
+    K = np.asarray(k, dtype=float).ravel()
+    if K.size != 9 or not np.all(np.isfinite(K)):
+        raise ConfigError(f"{source}: k must be 9 finite numbers (the row-major 3x3 camera matrix)")
+    if not K.any():
+        raise ConfigError(f"{source}: k is all zero (the camera is not calibrated)")
+    if K[1] != 0 or K[3] != 0 or not np.array_equal(K[6:], [0.0, 0.0, 1.0]):
+        raise ConfigError(f"{source}: k must be a pinhole matrix [fx 0 cx; 0 fy cy; 0 0 1], got {K.tolist()}")
+    dist = _dist(np.asarray(d, dtype=float).ravel().tolist() if d is not None else None)
+    if dist is not None and distortion_model not in OPENCV_DISTORTION_MODELS:
+        raise ConfigError(f"{source}: distortion model {distortion_model!r} is not supported "
+                          f"(camera.json holds OpenCV's {' / '.join(OPENCV_DISTORTION_MODELS)} coefficients)")
+    try:
+        return CameraIntrinsics.from_matrix(K.reshape(3, 3), w, h, dist)
+    except ConfigError as e:
+        raise ConfigError(f"{source}: {e}") from None

@@ -39,6 +39,20 @@ class PlanConfig:
     verify: bool = True
 
 
+def plan_config(product: ProductModel, *, product_given: bool = True, diameter_mm: float | None = None,
+                part_length_mm: float | None = None, segmenter: str = "depth") -> PlanConfig:
+    """The ``PlanConfig`` that ``depalletize plan`` (and the vision server) use for ``product``: the section diameter
+    is the product's (44 mm when no product was named), and a product of one length completes shafts with a hidden
+    end. ``diameter_mm`` / ``part_length_mm`` override either."""
+    if diameter_mm is None:
+        diameter_mm = 2000 * product.nominal_radius_m if product_given else 44.0
+    if part_length_mm is None and product_given and product.length_mm[0] == product.length_mm[1]:
+        part_length_mm = product.length_mm[0]
+    grasp = GraspConfig(radius_m=diameter_mm / 2000,
+                        part_length_m=None if part_length_mm is None else part_length_mm / 1000)
+    return PlanConfig(segmenter=segmenter, grasp=grasp, product=product)
+
+
 def refine_with_depth(masks: np.ndarray, depth_m: np.ndarray, band_m: float, grow_px: int = 0) -> np.ndarray:
     """(N, H, W) masks -> the pixels of each mask (grown by ``grow_px``) no deeper than its 5th-percentile depth +
     ``band_m``, then the 8-connected piece that overlaps the original mask most."""
