@@ -97,6 +97,12 @@ def _register() -> None:
 
     collect.register(app)
     app.add_typer(export.app, name="export")
+    from cellsight.cli import serve  # the vision server (service extra)
+
+    serve.register(app)
+    from cellsight.cli import importer  # `import rosbag` (extra `ros`, imported when run)
+
+    app.add_typer(importer.app, name="import")
 
 
 try:
