@@ -100,6 +100,7 @@ def _register() -> None:
     from cellsight.cli import serve  # the vision server (service extra)
 
     serve.register(app)
+    serve.register_bench(bench.app)
     from cellsight.cli import importer  # `import rosbag` (extra `ros`, imported when run)
 
     app.add_typer(importer.app, name="import")

@@ -24,7 +24,7 @@ def serve(
     arm: str = typer.Option("sim", "--arm", help="sim | xarm (the active tube-rack scan)."),
     cell: Path | None = typer.Option(None, "--cell", help="cell.yaml (devices, hand-eye; see docs/hardware.md)."),
     library: Path | None = typer.Option(None, "--library", help="Type library (default: DATA/types.sqlite)."),
-    rack: Path | None = typer.Option(None, "--rack", help="rack.yaml for requests without one (default: the standard 5x10)."),
+    rack: Path | None = typer.Option(None, "--rack", help="rack.yaml for requests without one (default: 5x10)."),
     product: str | None = typer.Option(None, "--product", help="product.yaml or a shipped product for plans."),
     handeye: Path | None = typer.Option(None, "--handeye", help="T.json (T_robot_camera) for depalletize plans."),
     token: str | None = typer.Option(None, "--token", envvar="CELLSIGHT_TOKEN",
@@ -62,3 +62,23 @@ def serve(
     finally:
         if robot is not None:
             robot.stop()
+
+
+def register_bench(bench_app: typer.Typer) -> None:
+    @bench_app.command("service")
+    def bench_service(
+        out: Path = typer.Option(Path("bench_out/service"), "--out", help="Folder for summary.json."),
+        seed: int = typer.Option(0, "--seed", min=0, help="Seed of the simulated rack frame."),
+        requests: int = typer.Option(200, "--requests", min=1, help="Sequential requests of the memory check."),
+        runs: int = typer.Option(15, "--runs", min=1, help="Timed requests (median)."),
+    ) -> None:
+        """The vision server: request latency vs in-process, 20 concurrent clients, memory, kill -9 durability."""
+        from cellsight.bench.service import run
+
+        s = run(out, seed, requests, runs)
+        m, k = s["memory_mb"], s["kill9"]
+        say(f"occupancy {s['frame']}: request {s['request_ms']:.0f} ms vs in-process {s['in_process_ms']:.0f} ms "
+            f"(ratio {s['ratio']:.2f}, target <= 1.2); 20 concurrent: {s['concurrent_20']['answered']}/20 answered "
+            f"in {s['concurrent_20']['wall_s']:.1f} s; memory +{m['growth']:.1f} MB over {requests} requests "
+            f"(target <= 50); kill -9: {k['lost']} of {k['answered_before_kill']} answered results lost, library "
+            f"{k['library_integrity']}; wrote {out / 'summary.json'}")

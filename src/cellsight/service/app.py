@@ -223,7 +223,7 @@ def _result_routes(app: FastAPI, svc: VisionService) -> None:
 
     @app.get("/v1/results/{result_id}/overlay.png", summary="The result's overlay image")
     def overlay(result_id: str) -> FileResponse:
-        return FileResponse(svc.store.file(result_id, "overlay.png"), media_type="image/png")
+        return FileResponse(svc.overlay(result_id), media_type="image/png")
 
     @app.get("/v1/results/{result_id}/frame/{name}", summary="The result's input frame: rgb.png, depth.png, "
              "camera.json")

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import shutil
 import threading
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -58,6 +59,10 @@ class VisionService:
         self.thumbnails = Path(config.data) / "thumbnails"
         self.thumbnails.mkdir(exist_ok=True)
         self.camera = open_camera(config.camera, self.cell_config, config.seed)
+        # Overlays are encoded (PNG is slow on noisy images: ~100 ms at 848x480) and written after the answer, one at
+        # a time; GET overlay.png waits for a pending one. A crash can lose an overlay, never a result.
+        self._overlays = ThreadPoolExecutor(1, thread_name_prefix="cellsight-overlay")
+        self._pending: dict[str, Future] = {}
         self._library_lock = threading.Lock()  # analyze/rename/merge: one writer of the type library at a time
         self._scan_count = 0
         self.T_robot_camera = self._handeye()
@@ -69,6 +74,7 @@ class VisionService:
         return load_handeye(path) if path else None
 
     def close(self) -> None:
+        self._overlays.shutdown(wait=True)
         if hasattr(self.camera, "close"):
             self.camera.close()
         self.store.close()
@@ -94,9 +100,29 @@ class VisionService:
                 out = fn(frame, folder, T, self.config.product)
             else:
                 out = fn(frame, folder)
-            if out.overlay is not None:
-                (folder / OVERLAY).write_bytes(_png(out.overlay))
-            return self.store.commit(rid, folder, out.doc, cell, kind, out.summary)
+            doc = self.store.commit(rid, folder, out.doc, cell, kind, out.summary)
+        self._write_overlay(rid, out.overlay)
+        return doc
+
+    def _write_overlay(self, rid: str, img: np.ndarray | None) -> None:
+        if img is None:
+            return
+        path = self.store.results / rid / OVERLAY
+
+        def write() -> None:
+            try:
+                write_atomic(path, _png(img))
+            finally:
+                self._pending.pop(rid, None)
+
+        self._pending[rid] = self._overlays.submit(write)
+
+    def overlay(self, rid: str) -> Path:
+        """The overlay PNG of result ``rid`` (waiting for it when it is still being written)."""
+        pending = self._pending.get(rid)
+        if pending is not None:
+            pending.result(timeout=60)
+        return self.store.file(rid, OVERLAY)
 
     # --- the active scan ------------------------------------------------------------------------------------------
     def scan(self, seed: int | None = None, index: int | None = None) -> dict[str, Any]:
@@ -122,10 +148,13 @@ class VisionService:
                 if (scan_dir / "global" / name).is_file():
                     shutil.copyfile(scan_dir / "global" / name, folder / name)
             doc["seed"], doc["index"] = seed, i
+            img = None
             if doc.get("status") == "ok":
                 self._thumbnails(doc, scan_dir)
-                (folder / OVERLAY).write_bytes(_png(self._scan_overlay(doc, scan_dir)))
-            return self.store.commit(rid, folder, doc, "tuberack", "scan", handlers.scan_summary(doc))
+                img = self._scan_overlay(doc, scan_dir)
+            stored = self.store.commit(rid, folder, doc, "tuberack", "scan", handlers.scan_summary(doc))
+        self._write_overlay(rid, img)
+        return stored
 
     def _caps_px(self, doc: dict[str, Any], scan_dir: Path) -> tuple[Any, list[tuple[dict, np.ndarray]]]:
         """The global frame and, per slot with a measured cap, its centre projected into that frame."""
