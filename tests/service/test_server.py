@@ -243,3 +243,19 @@ def test_store_ids_checked():
     for bad in ("../x", "A" * 32, "a" * 31, "", "a" * 32 + "/", None):
         with pytest.raises(NotFound):
             check_id(bad)  # type: ignore[arg-type]
+
+
+def test_folder_camera_captures_its_frames_in_turn(tmp_path, rack_frame):
+    run = start_server(ServiceConfig(data=tmp_path / "d", camera=f"folder:{rack_frame.parent}"))
+    try:
+        code, doc = get_json(run.url + "/v1/tuberack/occupancy", method="POST", body=b'{"capture": true}',
+                             headers=JSON)
+        assert code == 200 and doc["status"] == "ok"
+        gt = json.loads((rack_frame.parent / "gt.json").read_text())
+        assert np.array_equal(np.array(doc["occupancy"]), np.array(gt["occupancy"]))
+        depth = request(f"{run.url}/v1/results/{doc['id']}/frame/depth.png")[1]
+        assert depth == (rack_frame / "depth.png").read_bytes()
+    finally:
+        run.stop()
+    assert main(["serve", "--camera", "folder:/nonexistent", "--data", str(tmp_path / "e")]) == 2
+    assert not (tmp_path / "e").exists()

@@ -54,18 +54,18 @@ class VisionService:
         if config.arm not in ("sim", "xarm"):
             raise UsageError(f"--arm must be sim or xarm, got {config.arm!r}")
         self.cell_config = CellConfig.from_yaml(config.cell)
+        self.T_robot_camera = self._handeye()  # a bad --handeye or --camera fails before anything is written
+        self.camera = open_camera(config.camera, self.cell_config, config.seed)
         self.store = ResultStore(config.data)
         self.library_path = Path(config.library) if config.library else Path(config.data) / "types.sqlite"
         self.thumbnails = Path(config.data) / "thumbnails"
         self.thumbnails.mkdir(exist_ok=True)
-        self.camera = open_camera(config.camera, self.cell_config, config.seed)
         # Overlays are encoded (PNG is slow on noisy images: ~100 ms at 848x480) and written after the answer, one at
         # a time; GET overlay.png waits for a pending one. A crash can lose an overlay, never a result.
         self._overlays = ThreadPoolExecutor(1, thread_name_prefix="cellsight-overlay")
         self._pending: dict[str, Future] = {}
         self._library_lock = threading.Lock()  # analyze/rename/merge: one writer of the type library at a time
         self._scan_count = 0
-        self.T_robot_camera = self._handeye()
 
     def _handeye(self) -> np.ndarray | None:
         from cellsight.calib.points import load_handeye
@@ -203,7 +203,9 @@ class VisionService:
     def _library(self) -> Any:
         from cellsight.recognize.library import TypeLibrary
 
-        return TypeLibrary(self.library_path)
+        if not self.library_path.is_file():
+            raise NotFound("the type library is empty (no scan has been analysed yet)")
+        return TypeLibrary(self.library_path, create=False)
 
     def types(self) -> list[dict[str, Any]]:
         if not self.library_path.is_file():
