@@ -64,3 +64,6 @@ $CS depalletize run --sim --pallets 1 --seed 0 --layers 2 --top 4:6 --scale 0.5 
 echo
 echo "Demo finished: look at $OUT/occupancy.png (fitted grid, green = occupied) and $SCAN/global/rgb.png;"
 echo "'.venv/bin/cellsight --help' lists every command."
+echo
+echo "Next, the cell as a running system (HTTP API + operator page + robot socket, the simulated cell behind it):"
+echo "  .venv/bin/cellsight serve --data $OUT/cell_data --robot-port 5001    # then open http://127.0.0.1:8750/"

@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Builds the project environment in .venv/ (idempotent). Usage: scripts/setup.sh [--train|--test]
-#   (none)   the core + dev tools: enough for `make demo`
+#   (none)   the core + dev tools + the service extra (`cellsight serve`): enough for `make demo`
 #   --train  also PyTorch (CPU wheel torch==2.13.0 when it is available locally) and ONNX, for training/export
 #   --test   --train plus the `depth` extra (transformers), so the tests cover export parity and model loaders,
 #            the service / viz / dist / ros extras, and Debian's chromium + chromium-driver for the operator-page test
@@ -46,11 +46,11 @@ fi
 if [ "${1:-}" = "--train" ] || [ "${1:-}" = "--test" ]; then
   # The CPU build lies on this machine's disk; a plain 'torch' would pull a multi-GB CUDA build.
   "$VENV/bin/python" -m pip install -q "torch==2.13.0" || "$VENV/bin/python" -m pip install -q "torch>=2.4"
-  extras="dev,train"
+  extras="dev,train,service"
   [ "${1:-}" = "--test" ] && extras="dev,train,depth,service,viz,dist,ros"
   "$VENV/bin/python" -m pip install -q -e ".[$extras]"
 else
-  "$VENV/bin/python" -m pip install -q -e ".[dev]"
+  "$VENV/bin/python" -m pip install -q -e ".[dev,service]"
 fi
 "$VENV/bin/python" -c "import open3d, cv2, onnxruntime, cellsight" || { echo "setup: import check failed" >&2; exit 1; }
 echo "setup: environment ready in $VENV ($("$VENV/bin/python" --version))"
