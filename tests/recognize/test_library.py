@@ -261,3 +261,37 @@ def test_backup_check_restore(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "Traceback" not in err and err.count("error:") == 2
     assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".")) == []  # no temp file left
+
+
+def test_concurrent_scans_match_inside_the_write_transaction(tmp_path):
+    """Two writers at once: the second matches against the first one's committed types (it waits for the write
+    lock before matching), so two scans of the same three types make three types, as one after the other."""
+    import threading
+
+    path = tmp_path / "lib.sqlite"
+    TypeLibrary(path).close()
+    rng = np.random.default_rng(4)
+    centres = rng.normal(size=(3, 6)).astype(np.float32)
+    matching = threading.Event()
+    results = {}
+
+    def scan(name, slow):
+        def match(types):
+            if slow:
+                matching.set()
+                threading.Event().wait(0.4)  # the other writer tries to start meanwhile
+            known = {tuple(np.round(t.prototype, 1)): t.id for t in types}
+            return [Observation(0, k, c, type_id=known.get(tuple(np.round(c, 1))), group=k)
+                    for k, c in enumerate(centres)]
+
+        with TypeLibrary(path) as lib:
+            results[name] = lib.match_and_record(name, match)
+
+    a = threading.Thread(target=scan, args=("a", True))
+    a.start()
+    assert matching.wait(10)
+    scan("b", False)
+    a.join(30)
+    with TypeLibrary(path) as lib:
+        assert len(lib.types()) == 3 and all(t.n_obs == 2 for t in lib.types())
+    assert results["a"][0] == results["b"][0] and len(results["a"][1]) == 3 and results["b"][1] == set()

@@ -20,7 +20,7 @@ from __future__ import annotations
 import os
 import sqlite3
 import time
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from contextlib import closing, contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -203,34 +203,49 @@ class TypeLibrary:
     def record_scan(self, scan_id: str, observations: Sequence[Observation]) -> dict[tuple[int, int], int]:
         """Store one scan in a single transaction: observations of known types update their prototypes; each group of
         new tubes becomes a new type. Returns {(row, col): type id}. Re-recording the same scan id replaces it."""
+        with self._tx() as c:
+            return self._record(c, scan_id, observations)
+
+    def match_and_record(self, scan_id: str, match: Callable[[list[TubeType]], Sequence[Observation]]
+                         ) -> tuple[dict[tuple[int, int], int], set[int]]:
+        """``match(known types) -> observations`` and ``record_scan`` in one write transaction: concurrent writers
+        (two scans analysed at once, by threads or processes) are serialised, and each matches against the types the
+        others committed, so two scans of the same types give the same ids as one after the other. Returns
+        ({(row, col): type id}, the ids this scan created)."""
+        with self._tx() as c:
+            before = {t.id for t in self.types()}
+            out = self._record(c, scan_id, match(self.types()))
+        return out, set(out.values()) - before
+
+    def _record(self, c: sqlite3.Connection, scan_id: str, observations: Sequence[Observation]
+                ) -> dict[tuple[int, int], int]:
         dims = {np.asarray(o.feature).size for o in observations}
         if len(dims) > 1:
             raise InputError(f"features of one scan must share a length, got {sorted(dims)}")
         out: dict[tuple[int, int], int] = {}
-        with self._tx() as c:
-            old = [r[0] for r in c.execute("SELECT DISTINCT type_id FROM observations WHERE scan_id=?", (scan_id,))]
-            c.execute("DELETE FROM observations WHERE scan_id=?", (scan_id,))
-            new_ids: dict[int, int] = {}
-            now = _now()
-            touched = set(old)
-            for o in observations:
-                f = np.asarray(o.feature, np.float32).ravel()
-                tid = o.type_id
-                if tid is None:
-                    key = o.group if o.group >= 0 else -(len(new_ids) + 1000)
-                    if key not in new_ids:
-                        cur = c.execute("INSERT INTO types(name, prototype, dim, spread, n_obs, created_at, updated_at)"
-                                        " VALUES (NULL, ?, ?, 0, 0, ?, ?)", (f.tobytes(), f.size, now, now))
-                        new_ids[key] = int(cur.lastrowid)
-                    tid = new_ids[key]
-                elif c.execute("SELECT 1 FROM types WHERE id=?", (tid,)).fetchone() is None:
-                    raise InputError(f"observation at slot ({o.row}, {o.col}) names unknown type {tid}")
-                c.execute("INSERT INTO observations(type_id, scan_id, row, col, feature, created_at) "
-                          "VALUES (?, ?, ?, ?, ?, ?)", (tid, scan_id, o.row, o.col, f.tobytes(), now))
-                out[(o.row, o.col)] = tid
-                touched.add(tid)
-            for tid in touched:
-                self._refresh(tid)
+        old = [r[0] for r in c.execute("SELECT DISTINCT type_id FROM observations WHERE scan_id=?", (scan_id,))]
+        c.execute("DELETE FROM observations WHERE scan_id=?", (scan_id,))
+        new_ids: dict[int, int] = {}
+        now = _now()
+        touched = set(old)
+        for o in observations:
+            f = np.asarray(o.feature, np.float32).ravel()
+            tid = o.type_id
+            if tid is None:
+                key = o.group if o.group >= 0 else -(len(new_ids) + 1000)
+                if key not in new_ids:
+                    cur = c.execute("INSERT INTO types(name, prototype, dim, spread, n_obs, created_at, updated_at)"
+                                    " VALUES (NULL, ?, ?, 0, 0, ?, ?)", (f.tobytes(), f.size, now, now))
+                    new_ids[key] = int(cur.lastrowid)
+                tid = new_ids[key]
+            elif c.execute("SELECT 1 FROM types WHERE id=?", (tid,)).fetchone() is None:
+                raise InputError(f"observation at slot ({o.row}, {o.col}) names unknown type {tid}")
+            c.execute("INSERT INTO observations(type_id, scan_id, row, col, feature, created_at) "
+                      "VALUES (?, ?, ?, ?, ?, ?)", (tid, scan_id, o.row, o.col, f.tobytes(), now))
+            out[(o.row, o.col)] = tid
+            touched.add(tid)
+        for tid in touched:
+            self._refresh(tid)
         return out
 
     def name(self, type_id: int, name: str) -> TubeType:

@@ -116,20 +116,23 @@ def measure_caps(g: RGBDFrame, views: list[tuple[str, RGBDFrame]], rack: RackMod
 
 def _record_types(library: TypeLibrary, keys: list[tuple[int, int]], F: np.ndarray, scan_id: str,
                   config: AnalyzeConfig) -> tuple[dict[tuple[int, int], int | None], set[int], dict[int, str | None]]:
-    """Open-set assignment of the features ``F`` (one row per slot in ``keys``) against the library and one
-    transaction that records them: (type id per slot, ids of the types this scan created, names of all types)."""
+    """Open-set assignment of the features ``F`` (one row per slot in ``keys``) against the library, inside the one
+    transaction that records them (concurrent scans are serialised and see each other's types): (type id per
+    slot, ids of the types this scan created, names of all types)."""
     library.check_features(FEATURE_VERSION)
     ids: dict[tuple[int, int], int | None] = {k: None for k in keys}
     new_ids: set[int] = set()
-    if keys:
-        known = [t for t in library.types() if t.prototype.size == F.shape[1]]
+
+    def match(types: list[Any]) -> list[Observation]:
+        known = [t for t in types if t.prototype.size == F.shape[1]]
         j, groups = assign(F, np.array([t.prototype for t in known]).reshape(len(known), F.shape[1]),
                            np.array([t.spread for t in known]), config.openset)
-        obs = [Observation(k[0], k[1], F[i], type_id=known[j[i]].id if j[i] >= 0 else None, group=int(groups[i]))
-               for i, k in enumerate(keys)]
-        before = {t.id for t in library.types()}
-        ids = dict(library.record_scan(scan_id, obs))
-        new_ids = set(ids.values()) - before
+        return [Observation(k[0], k[1], F[i], type_id=known[j[i]].id if j[i] >= 0 else None, group=int(groups[i]))
+                for i, k in enumerate(keys)]
+
+    if keys:
+        recorded, new_ids = library.match_and_record(scan_id, match)
+        ids = dict(recorded)
     return ids, new_ids, {t.id: t.name for t in library.types()}
 
 
