@@ -62,43 +62,50 @@ def evaluate_frames(ps: Any, plan_config: Any) -> dict[str, Any]:
     return out
 
 
-def run(pallets: int = 10, layers: int | None = 2, lengths: tuple[str, ...] = ("short", "medium", "long"),
-        seed: int = EVAL_SEED, out_dir: str | Path | None = None, progress: Any = None,
-        image_scale: float = 1.0, mode: str = "realistic") -> dict[str, Any]:
-    from cellsight.bench.sim import cpu_name
-    from cellsight.calib.report import residual_plot
+def _one_pallet(job: tuple) -> tuple[str, dict[str, Any], Any]:
+    """One pallet of the protocol (a job for ``map_jobs``): its frames scored, then the loop run on it."""
     from cellsight.cells.depalletize.grasp import GraspConfig
     from cellsight.cells.depalletize.pipeline import PlanConfig
-    from cellsight.hw.sim_pallet import LoopConfig, run_pallet, summarize
+    from cellsight.hw.sim_pallet import LoopConfig, run_pallet
     from cellsight.sim.scenes.pallet import PalletConfig, make_pallet_scene
+
+    lc, i, k, seed, layers, image_scale, mode = job
+    ps = make_pallet_scene(seed, 1000 * k + i, PalletConfig(length_class=lc, image_scale=image_scale))
+    ev = evaluate_frames(ps, PlanConfig(grasp=GraspConfig(part_length_m=ps.spec.length_m, radius_m=ps.spec.radius_m)))
+    return lc, ev, run_pallet(ps, LoopConfig(layers_to_clear=layers, mode=mode), pallet=i)
+
+
+def run(pallets: int = 10, layers: int | None = 2, lengths: tuple[str, ...] = ("short", "medium", "long"),
+        seed: int = EVAL_SEED, out_dir: str | Path | None = None, progress: Any = None,
+        image_scale: float = 1.0, mode: str = "realistic", ray: str | None = None, workers: int = 1
+        ) -> dict[str, Any]:
+    """The protocol's summary; pallets run as jobs (``workers`` processes, or Ray tasks with ``ray``), the same
+    summary either way but for timings."""
+    from cellsight.bench.sim import cpu_name
+    from cellsight.calib.report import residual_plot
+    from cellsight.dist.jobs import map_jobs, ticker
+    from cellsight.hw.sim_pallet import summarize
 
     t_start = time.perf_counter()
     out = Path(out_dir) if out_dir is not None else None
-    log = None
-    if out is not None:
-        out.mkdir(parents=True, exist_ok=True)
-        log = (out / "picks.jsonl").open("w")
-    jobs = [(lc, i) for lc in lengths for i in range(pallets)]
-    it = progress(jobs, len(jobs), "depalletize") if progress else jobs
+    jobs = [(lc, i, k, seed, layers, image_scale, mode) for k, lc in enumerate(lengths) for i in range(pallets)]
+    results = map_jobs(_one_pallet, jobs, workers=workers, ray=ray, on_done=ticker(progress, len(jobs),
+                                                                                     "depalletize"))
     runs: dict[str, list] = {lc: [] for lc in lengths}
     seg = {"tp": 0, "fp": 0, "fn": 0, "ignored": 0, "first_pick_ok": 0, "frames": 0, "plan_ms": []}
-    try:
-        for lc, i in it:
-            ps = make_pallet_scene(seed, 1000 * lengths.index(lc) + i,
-                                   PalletConfig(length_class=lc, image_scale=image_scale))
-            ev = evaluate_frames(ps, PlanConfig(grasp=GraspConfig(part_length_m=ps.spec.length_m,
-                                                                  radius_m=ps.spec.radius_m)))
-            for k, v in ev.items():
-                seg[k] = seg[k] + v
-            run_ = run_pallet(ps, LoopConfig(layers_to_clear=layers, mode=mode), pallet=len(runs[lc]))
-            for r in run_.records:
-                r["length_class"] = lc
-                if log:
-                    log.write(json.dumps(r) + "\n")
-            runs[lc].append(run_)
-    finally:
-        if log:
-            log.close()
+    lines = []
+    for lc, ev, run_ in results:
+        for key, v in ev.items():
+            seg[key] = seg[key] + v
+        for r in run_.records:
+            r["length_class"] = lc
+            lines.append(json.dumps(r) + "\n")
+        runs[lc].append(run_)
+    if out is not None:
+        from cellsight.core.files import write_atomic
+
+        out.mkdir(parents=True, exist_ok=True)
+        write_atomic(out / "picks.jsonl", "".join(lines))
     per = {lc: summarize(rs, lc) for lc, rs in runs.items()}
     total = summarize([r for rs in runs.values() for r in rs])
     errs = [r["grasp_err_mm"] for rs in runs.values() for run_ in rs for r in run_.records

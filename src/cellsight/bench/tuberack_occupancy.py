@@ -27,9 +27,10 @@ def conditions() -> list[dict[str, Any]]:
     return out
 
 
-def run(n_per_condition: int = 10, sensor: str = "d405", image_size: tuple[int, int] = (848, 480),
-        methods: tuple[str, ...] = ("geometric", "learned", "auto"), progress: Any = None) -> dict[str, Any]:
-    from cellsight.bench.sim import cpu_name
+def score_scene(job: tuple[dict[str, Any], int, int, str, tuple[int, int], tuple[str, ...]]) -> dict[str, Any]:
+    """One evaluation scene (a job for ``cellsight.dist.jobs.map_jobs``): (condition, condition index, k, sensor,
+    image size, methods) -> per method: status, wrong slots, cap-centre errors (px) and latency (ms). Scene
+    ``ci * 1000 + k`` of ``EVAL_SEED`` and its sensor noise depend on nothing else, so any worker gives the same."""
     from cellsight.cells.tuberack import estimate_occupancy
     from cellsight.core.rack import RackModel
     from cellsight.sim.capture import capture
@@ -37,37 +38,55 @@ def run(n_per_condition: int = 10, sensor: str = "d405", image_size: tuple[int, 
     from cellsight.sim.scenes.tuberack import TubeRackConfig, make_tuberack_scene
     from cellsight.sim.sensors import get_sensor
 
+    c, ci, k, sensor, image_size, methods = job
     rack = RackModel.standard()
-    sens = get_sensor(sensor)
+    cfg = TubeRackConfig(tubes=c["tubes"], types=c["types"], sensor=sensor, image_size=image_size)
+    index = ci * 1000 + k
+    trs = make_tuberack_scene(EVAL_SEED, index, cfg, rack)
+    rng = np.random.default_rng([EVAL_SEED, index])
+    cap = capture(Renderer(trs.scene), trs.global_view(), get_sensor(sensor), cfg.render, rng)
+    gt = trs.occupancy()
+    vgt = trs.view_ground_truth(trs.global_view(), cap.instance_ids)["cap_center_px"]
+    out: dict[str, Any] = {}
+    for m in methods:
+        t0 = time.perf_counter()
+        res = estimate_occupancy(cap.frame, rack, m)
+        r: dict[str, Any] = {"status": res.status, "ms": 1000 * (time.perf_counter() - t0)}
+        if res.status != "error":
+            r["wrong"] = int((res.occupancy != gt).sum())
+            r["err"] = [float(np.linalg.norm(np.asarray(vgt[s.row][s.col]) - s.cap_center_px)) for s in res.slots
+                        if s.cap_center_px is not None and vgt[s.row][s.col] is not None]
+        out[m] = r
+    return out
+
+
+def run(n_per_condition: int = 10, sensor: str = "d405", image_size: tuple[int, int] = (848, 480),
+        methods: tuple[str, ...] = ("geometric", "learned", "auto"), progress: Any = None, workers: int = 1,
+        ray: str | None = None) -> dict[str, Any]:
+    """The Table I protocol; scenes run as jobs (``workers`` processes or Ray tasks, ``ray``: local or a cluster
+    address) with the same summary, latencies aside, as one after the other."""
+    from cellsight.bench.sim import cpu_name
+    from cellsight.core.rack import RackModel
+    from cellsight.dist.jobs import map_jobs, ticker
+
+    rack = RackModel.standard()
     conds = conditions()
-    jobs = [(ci, k) for ci in range(len(conds)) for k in range(n_per_condition)]
+    keys = [(ci, k) for ci in range(len(conds)) for k in range(n_per_condition)]
+    jobs = [(conds[ci], ci, k, sensor, tuple(image_size), tuple(methods)) for ci, k in keys]
+    results = map_jobs(score_scene, jobs, workers=workers, ray=ray,
+                       on_done=ticker(progress, len(jobs), "tube-rack occupancy"))
     per: dict[str, dict[str, list]] = {}
-    iterator = progress(jobs, len(jobs), "tube-rack occupancy") if progress else jobs
-    for ci, k in iterator:
-        c = conds[ci]
-        cfg = TubeRackConfig(tubes=c["tubes"], types=c["types"], sensor=sensor, image_size=image_size)
-        index = ci * 1000 + k
-        trs = make_tuberack_scene(EVAL_SEED, index, cfg, rack)
-        rng = np.random.default_rng([EVAL_SEED, index])
-        cap = capture(Renderer(trs.scene), trs.global_view(), sens, cfg.render, rng)
-        gt = trs.occupancy()
-        vgt = trs.view_ground_truth(trs.global_view(), cap.instance_ids)["cap_center_px"]
-        for m in methods:
-            t0 = time.perf_counter()
-            res = estimate_occupancy(cap.frame, rack, m)
-            dt = 1000 * (time.perf_counter() - t0)
-            d = per.setdefault(m, {}).setdefault(c["name"], {"wrong": [], "exact": [], "err": [], "ms": [],
-                                                              "status": []})
-            d["status"].append(res.status)
-            if res.status == "error":
+    for (ci, _), scene in zip(keys, results, strict=True):
+        for m, r in scene.items():
+            d = per.setdefault(m, {}).setdefault(conds[ci]["name"], {"wrong": [], "exact": [], "err": [], "ms": [],
+                                                                      "status": []})
+            d["status"].append(r["status"])
+            if r["status"] == "error":
                 continue
-            wrong = int((res.occupancy != gt).sum())
-            d["wrong"].append(wrong)
-            d["exact"].append(wrong == 0)
-            d["ms"].append(dt)
-            for s in res.slots:
-                if s.cap_center_px is not None and vgt[s.row][s.col] is not None:
-                    d["err"].append(float(np.linalg.norm(np.asarray(vgt[s.row][s.col]) - s.cap_center_px)))
+            d["wrong"].append(r["wrong"])
+            d["exact"].append(r["wrong"] == 0)
+            d["ms"].append(r["ms"])
+            d["err"].extend(r["err"])
     n_slots = rack.rows * rack.cols
     summary: dict[str, Any] = {"benchmark": "tuberack-occupancy", "methods": {}}
     for m, by_cond in per.items():

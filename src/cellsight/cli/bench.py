@@ -7,6 +7,7 @@ from pathlib import Path
 import typer
 
 from cellsight.cli.common import check_outputs, say, write_json
+from cellsight.cli.sim import ray_option
 
 app = typer.Typer(help="Benchmarks (see BENCHMARKS.md).", no_args_is_help=True)
 
@@ -24,12 +25,15 @@ def sim(
     frames: int = typer.Option(20, "--frames", min=1, help="Frames per run."),
     runs: int = typer.Option(3, "--runs", min=1, help="Runs; the median is reported."),
     sensor: str = typer.Option("d405", "--sensor", help="Sensor model."),
+    workers: int = typer.Option(1, "--workers", min=1, help="Runs at a time (processes or Ray CPUs); 1 for the "
+                                "recorded single-frame latency."),
+    ray: str | None = ray_option(),
 ) -> None:
     """Simulator speed: 640x480 global view of a full 5x10 rack (RGB + depth + labels)."""
     from cellsight.bench.sim import bench_sim
 
     summary = _summary(out)
-    s = bench_sim(frames=min(frames, 5) if quick else frames, runs=runs, sensor=sensor)
+    s = bench_sim(frames=min(frames, 5) if quick else frames, runs=runs, sensor=sensor, workers=workers, ray=ray)
     write_json(s, summary)
     say(f"sim bench on {s['machine']['cpu']} ({s['machine']['cores']} cores), {s['triangles']} triangles, "
         f"{s['resolution'][0]}x{s['resolution'][1]}, sensor {s['sensor']}:")
@@ -37,6 +41,10 @@ def sim(
         say(f"  {name:18s} {m['ms_per_frame']:7.1f} ms/frame  {m['fps']:6.1f} fps  (runs {m['runs_ms']})")
     say(f"  scene build + BVH {s['scene_build_s']:.2f} s; target {s['target_fps']:.0f} fps (full); "
         f"summary in {out / 'summary.json'}")
+    p = s["parallel"]
+    if workers > 1 or ray:
+        say(f"  {s['runs']} runs, {workers} at a time{f' on Ray {ray}' if ray else ''}: {p['frames_per_s']:.1f} "
+            f"frames/s over {p['wall_s']:.1f} s ({len(p['hosts'])} host(s))")
 
 
 @app.command("tuberack-occupancy")
@@ -46,13 +54,16 @@ def tuberack_occupancy(
     n: int = typer.Option(10, "--n", min=1, help="Scenes per condition."),
     sensor: str = typer.Option("d405", "--sensor", help="Sensor model."),
     width: int = typer.Option(848, "--width", help="Image width (height 480)."),
+    workers: int = typer.Option(1, "--workers", min=1, help="Scenes at a time (processes or Ray CPUs); latencies "
+                                "are timed on busy cores then."),
+    ray: str | None = ray_option(),
 ) -> None:
     """Tube-rack paper Table I protocol: per-slot accuracy, exact match, cap error, latency; both methods."""
     from cellsight.bench.tuberack_occupancy import run
     from cellsight.cli.common import progress
 
     summary = _summary(out)
-    s = run(2 if quick else n, sensor, (width, 480), progress=progress)
+    s = run(2 if quick else n, sensor, (width, 480), progress=progress, workers=workers, ray=ray)
     write_json(s, summary)
     for m, ms in s["methods"].items():
         if not ms["available"]:
@@ -127,19 +138,32 @@ def tuberack_types(
     reps: int = typer.Option(2, "--reps", min=1),
     seed: int = typer.Option(None, "--seed", min=0, help="Scene seed of the racks (default 930000, the recorded "
                              "benchmark; another seed draws other racks, lamps and cameras)."),
+    appearance: str = typer.Option("default", "--appearance", help="default, shifted (light, exposure, white "
+                                   "balance, tone curve, rack colours outside the calibrated ranges) or both."),
 ) -> None:
     """Table III: matching and new-type accuracy with 2/3/4 known types x 10/20/30 tubes, look-alikes included."""
-    from cellsight.bench.tuberack_types import EVAL_SEED, run
+    from cellsight.bench.tuberack_types import APPEARANCES, EVAL_SEED, run_appearances
     from cellsight.cli.common import progress
+    from cellsight.core.errors import UsageError
 
+    if appearance not in (*APPEARANCES, "both"):
+        raise UsageError(f"unknown appearance {appearance!r}; choose default, shifted or both")
     summary = _summary(out)
-    s = run(1 if quick else reps, progress=progress, seed=EVAL_SEED if seed is None else seed)
+    looks = APPEARANCES if appearance == "both" else (appearance,)
+    s = run_appearances(looks, 1 if quick else reps, progress=progress, seed=EVAL_SEED if seed is None else seed)
     write_json(s, summary)
-    say("known types  tubes  matching  new-type   (paper, 4 known: matching 86.7 %, new-type 58.8 %)")
-    for r in s["rows"]:
-        say(f"{r['known_types']:11d} {r['tubes']:6d}  {r['matching_accuracy']:8.3f}  {r['new_type_accuracy']:8.3f}")
-    say(f"mean matching {s['matching_accuracy']:.3f}, mean new-type {s['new_type_accuracy']:.3f}; worst cell "
-        f"{s['worst_cell']}")
+    runs = s["appearances"]
+    say("known types  tubes  " + "  ".join(f"{a + ' matching':>17s}  {a + ' new-type':>17s}" for a in runs)
+        + "   (paper, 4 known: matching 86.7 %, new-type 58.8 %)")
+    for i, r in enumerate(s["rows"]):
+        say(f"{r['known_types']:11d} {r['tubes']:6d}  " + "  ".join(
+            f"{q['rows'][i]['matching_accuracy']:17.3f}  {q['rows'][i]['new_type_accuracy']:17.3f}"
+            for q in runs.values()))
+    for a, q in runs.items():
+        say(f"{a}: mean matching {q['matching_accuracy']:.3f}, mean new-type {q['new_type_accuracy']:.3f}; worst "
+            f"cell {q['worst_cell']} ({q['wall_s']:.0f} s)")
+    if "gap" in s:
+        say(f"gap (default - shifted): {s['gap']}")
 
 
 @app.command("occupancy-finetune")

@@ -8,6 +8,7 @@ from pathlib import Path
 import typer
 
 from cellsight.cli.common import check_outputs, output_dir, progress, say, write_json, write_png
+from cellsight.cli.sim import ray_option
 
 app = typer.Typer(help="Depalletizing camshafts: plan grasps, run the pick-and-place loop.", no_args_is_help=True)
 
@@ -40,6 +41,9 @@ def plan(
                                        help="product.yaml, or a shipped product: camshaft_short | camshaft_medium | "
                                             "camshaft_long | camshaft_any [default: camshaft_any]. Candidates "
                                             "that are not the product are never planned."),
+    rerun: Path | None = typer.Option(None, "--rerun", help="Write a rerun recording (.rrd) here (docs/rerun.md)."),
+    rerun_spawn: bool = typer.Option(False, "--rerun-spawn", help="Open the recording in a rerun viewer, when one "
+                                     "can be started."),
 ) -> None:
     """Instances, grasp points (camera and robot frame) and the pick order of one frame.
 
@@ -49,9 +53,11 @@ def plan(
     from cellsight.cells.depalletize.pipeline import plan_config
     from cellsight.cells.depalletize.product import load_product
     from cellsight.core.frame import load_frame
+    from cellsight.io.rerun import log_plan, require_rerun, write_recording
 
-    check_outputs({"plan": out, "overlay": overlay}, [frame_dir, handeye,
-                                                      Path(product) if product is not None else None])
+    check_outputs({"plan": out, "overlay": overlay, "recording": rerun},
+                  [frame_dir, handeye, Path(product) if product is not None else None])
+    require_rerun(rerun, rerun_spawn)
     prod = load_product(product)
     T = load_handeye(handeye) if handeye is not None else None
     frame = load_frame(frame_dir)
@@ -65,6 +71,7 @@ def plan(
         from cellsight.cells.depalletize.overlay import draw_plan
 
         write_png(overlay, draw_plan(frame, res))
+    write_recording(rerun, rerun_spawn, log_plan, frame, data)
     n, k = len(res.ids), len(res.pick_order)
     if res.status == "no_parts":
         say(f"no_parts: none of {n} candidate(s) is a {prod.name} ({res.timing_ms['total']:.0f} ms); wrote {out}")
@@ -95,12 +102,16 @@ def run(
     mode: str = typer.Option("realistic", "--mode",
                              help="realistic: what a real cell knows (calibrated hand-eye, product.yaml, lift from "
                                   "depth, Table 2 noise); oracle: the simulator's truths (labelled oracle)."),
+    rerun: Path | None = typer.Option(None, "--rerun", help="Write a rerun recording (.rrd) here (docs/rerun.md)."),
+    rerun_spawn: bool = typer.Option(False, "--rerun-spawn", help="Open the recording in a rerun viewer, when one "
+                                     "can be started."),
 ) -> None:
     """Empty simulated pallets: capture, plan, pick, platform, conveyor; log every pick and summarise."""
     from cellsight.cells.depalletize.pipeline import PlanConfig
     from cellsight.cli.sim import parse_range
     from cellsight.core.errors import InputError, UsageError
     from cellsight.hw.sim_pallet import LoopConfig, run_pallet, summarize
+    from cellsight.io.rerun import recording, require_rerun
     from cellsight.segment import get_segmenter
     from cellsight.sim.scenes.pallet import PalletConfig, make_pallet_scene
 
@@ -111,20 +122,24 @@ def run(
     names = _lengths(length)
     lay, tp = parse_range(layers, "layers", 0, 40), parse_range(top, "top", 0, 16)
     get_segmenter(segmenter)  # a bad name or model folder fails here, before anything is written
+    if rerun is not None:
+        check_outputs({"recording": rerun, "pick log": out / "picks.jsonl", "summary": out / "summary.json"}, [],
+                      {"output folder": out})
+    require_rerun(rerun, rerun_spawn)
     output_dir(out)
     try:
         log = (out / "picks.jsonl").open("w")
     except OSError as e:
         raise InputError(f"{out}: cannot write ({e.strerror})") from None
     runs = []
-    with log:
+    with log, recording(rerun, rerun_spawn) as rec:
         for i in progress(range(pallets), pallets, "pallets"):
             cfg = PalletConfig(length_class=names[i % len(names)], layers=lay, top_remaining=tp, image_scale=scale)
             ps = make_pallet_scene(seed, i, cfg)
             lc = LoopConfig(plan=PlanConfig(segmenter=segmenter), layers_to_clear=layers_to_clear,
                             calib_error_mm=calib_error_mm, mode=mode)
             r = run_pallet(ps, lc, i,
-                           on_record=lambda rec: log.write(json.dumps(rec) + "\n"))
+                           on_record=lambda r: log.write(json.dumps(r) + "\n"), recorder=rec)
             runs.append(r)
     s = summarize(runs, names[0] if len(names) == 1 else None)
     s.update({"seed": seed, "lengths": list(names), "image_scale": scale, "segmenter": segmenter})
@@ -145,6 +160,7 @@ def run(
 
 def register_sim(sim_app: typer.Typer) -> None:
     """Add this cell's ``cellsight sim ...`` command(s)."""
+    from cellsight.cli.sim import RAY_HELP
 
     @sim_app.command("pallet")
     def pallet(
@@ -155,16 +171,20 @@ def register_sim(sim_app: typer.Typer) -> None:
         layers: str = typer.Option("8:12", "--layers", help="Layers, N or MIN:MAX."),
         top: str = typer.Option("1:16", "--top", help="Shafts left on the top layer, N or MIN:MAX."),
         scale: float = typer.Option(1.0, "--scale", min=0.1, max=1.0, help="Image scale (1 = 1280x960)."),
+        workers: int = typer.Option(1, "--workers", min=1, help="Parallel worker processes."),
+        ray: str | None = typer.Option(None, "--ray", metavar="local|ADDRESS", help=RAY_HELP),
     ) -> None:
         """Camshaft pallets: a frame folder per gantry station and gt.json per pallet."""
-        from cellsight.cli.sim import parse_range
-        from cellsight.sim.scenes.pallet import PalletConfig, write_pallet_scene
+        from cellsight.cli.common import run_jobs
+        from cellsight.cli.sim import one_pallet, parse_range
+        from cellsight.sim.scenes.pallet import PalletConfig
 
         names = _lengths(length)
         lay, tp = parse_range(layers, "layers", 0, 40), parse_range(top, "top", 0, 16)
-        for i in progress(range(n), n, "pallets"):
-            cfg = PalletConfig(length_class=names[i % len(names)], layers=lay, top_remaining=tp, image_scale=scale)
-            write_pallet_scene(out / f"pallet_{i:05d}", seed, i, cfg)
+        jobs = [(out / f"pallet_{i:05d}", seed, i, PalletConfig(length_class=names[i % len(names)], layers=lay,
+                                                                  top_remaining=tp, image_scale=scale))
+                for i in range(n)]
+        run_jobs(one_pallet, jobs, workers, "pallets", ray=ray, folders=True)
         say(f"wrote {n} pallet(s) to {out}")
 
 
@@ -184,6 +204,8 @@ def _register_depalletize_bench(bench_app: typer.Typer) -> None:
         layers: int = typer.Option(2, "--layers", min=0, help="Layers cleared per pallet (0 = whole pallet)."),
         seed: int = typer.Option(990_000, "--seed", min=0, help="Pallet seed (990000: the evaluation seed)."),
         mode: str = typer.Option("realistic", "--mode", help="realistic (default) | oracle (the simulator's truths)."),
+        workers: int = typer.Option(1, "--workers", min=1, help="Pallets run in this many processes."),
+        ray: str | None = ray_option(),
     ) -> None:
         """Paper's grasp experiment: success rate, grasp error, segmentation F1, planning time."""
         from cellsight.bench.depalletize import run as bench_run
@@ -192,7 +214,7 @@ def _register_depalletize_bench(bench_app: typer.Typer) -> None:
         if mode not in ("realistic", "oracle"):
             raise UsageError(f"--mode must be realistic or oracle, got {mode!r}")
         s = bench_run(2 if quick else pallets, 1 if quick else (layers or None), seed=seed, out_dir=out,
-                      progress=progress, mode=mode)
+                      progress=progress, mode=mode, ray=ray, workers=workers)
         say(f"mode {mode}" + (" (the simulator's truths: not comparable with a real cell)" if mode == "oracle" else
                               f" (hand-eye error at the top layer {s['handeye_error_at_top_layer_mm']['mean']:.2f} "
                               f"mm mean, {s['handeye_error_at_top_layer_mm']['max']:.2f} max)"))

@@ -44,16 +44,24 @@ def gaps(
     roi: str = typer.Option(None, "--roi", help="Camera-frame passthrough box xmin,xmax,ymin,ymax,zmin,zmax (m)."),
     overlay: bool = typer.Option(False, "--overlay", help="Also write the overlay PNG beside gaps.json."),
     overlay_path: Path = typer.Option(None, "--overlay-path", help="Where to write the overlay (implies --overlay)."),
+    rerun: Path = typer.Option(None, "--rerun", help="Write a rerun recording (.rrd) here (docs/rerun.md)."),
+    rerun_spawn: bool = typer.Option(False, "--rerun-spawn", help="Open the recording in a rerun viewer, when one "
+                                     "can be started."),
 ) -> None:
     """Gaps (recesses) in a depth frame or point cloud: centres, bounds and volumes."""
     from cellsight.cells.disassembly.gaps import detect_gaps
     from cellsight.core.frame import load_frame
+    from cellsight.io.rerun import log_gaps, require_rerun, write_recording
     from cellsight.pointcloud.filters import read_cloud
 
+    if rerun is not None:
+        check_outputs({"gaps JSON": out, "overlay": overlay_path, "recording": rerun}, [source])
+    require_rerun(rerun, rerun_spawn)
     cfg = _gap_config(clusterer, threshold, volume, roi)
-    frame = None
+    frame = pts = None
     if source.suffix.lower() in (".ply", ".pcd", ".xyz", ".pts"):
-        res = detect_gaps(points=read_cloud(source), config=cfg)
+        pts = read_cloud(source)
+        res = detect_gaps(points=pts, config=cfg)
     else:
         frame = load_frame(source)
         res = detect_gaps(frame, config=cfg)
@@ -70,6 +78,7 @@ def gaps(
         from cellsight.cells.disassembly.overlay import gaps_overlay, write_overlay
 
         write_overlay(gaps_overlay(frame, res), overlay_path or out.with_name(out.stem + "_overlay.png"))
+    write_recording(rerun, rerun_spawn, log_gaps, frame, doc, pts)
     say(f"{len(res.gaps)} gap(s): " + ", ".join(f"{g.volume_cm3:.2f} cm3" for g in res.gaps[:8])
         + f"; {res.timing_ms['total']:.0f} ms; wrote {out}")
 
@@ -82,12 +91,19 @@ def analyze(
     parts_model: list[Path] = typer.Option(None, "--parts-model", help="Parts model folder (`cellsight train "
                                            "parts`); repeat for both variants. Default: the shipped ones."),
     no_parts: bool = typer.Option(False, "--no-parts", help="Skip part segmentation."),
+    rerun: Path = typer.Option(None, "--rerun", help="Write a rerun recording (.rrd) here (docs/rerun.md)."),
+    rerun_spawn: bool = typer.Option(False, "--rerun-spawn", help="Open the recording in a rerun viewer, when one "
+                                     "can be started."),
 ) -> None:
     """All detectors on one scene, merged into one predicate document (predicates.json)."""
     from cellsight.cells.disassembly.gaps import GapConfig
     from cellsight.cells.disassembly.parts import cached_parts_model
     from cellsight.cells.disassembly.predicates import AnalyzeConfig, analyze, load_scene
+    from cellsight.io.rerun import log_predicates, require_rerun, write_recording
 
+    if rerun is not None:
+        check_outputs({"predicates JSON": out, "recording": rerun}, [scene])
+    require_rerun(rerun, rerun_spawn)
     if no_parts and parts_model:
         raise UsageError("--no-parts and --parts-model exclude each other")
     for p in parts_model or []:
@@ -96,6 +112,7 @@ def analyze(
     rgbd, top = load_scene(scene)
     doc = analyze(rgbd, top, AnalyzeConfig(gaps=GapConfig(clusterer=clusterer), parts_models=models))
     write_json(doc, out)
+    write_recording(rerun, rerun_spawn, log_predicates, rgbd, top, doc)
     vols = ", ".join(f"{g['volume_cm3']:.2f}" for g in doc["gaps"][:8])
     parts = doc.get("parts")
     part_txt = "" if parts is None else (f"{len(parts)} part(s) in the "
@@ -132,6 +149,9 @@ def screws(
     sources: str = typer.Option("all", "--sources", help="all (Hough + blobs) | hough"),
     form_factor: str = typer.Option("auto", "--form-factor", help="Drive size for the scale from its outline when "
                                     "there is no depth, pose or --distance-m: auto | 3.5 | 2.5."),
+    rerun: Path = typer.Option(None, "--rerun", help="Write a rerun recording (.rrd) here (docs/rerun.md)."),
+    rerun_spawn: bool = typer.Option(False, "--rerun-spawn", help="Open the recording in a rerun viewer, when one "
+                                     "can be started."),
 ) -> None:
     """Screw heads: circle candidates classified by the CNN ensemble (sizes in mm need depth, a distance, or the
     drive's outline in view)."""
@@ -139,12 +159,16 @@ def screws(
     from cellsight.cells.disassembly.screws import work_distance_m
     from cellsight.cells.disassembly.screws_image import find_image_screws, screws_overlay
     from cellsight.core.frame import load_frame
+    from cellsight.io.rerun import log_screws, require_rerun, write_recording
 
+    if rerun is not None:
+        check_outputs({"screws JSON": out, "overlay": overlay, "recording": rerun}, [source])
+    require_rerun(rerun, rerun_spawn)
     if sources not in ("all", "hough"):
         raise UsageError(f"--sources must be all or hough, got {sources!r}")
     _check_distance(distance_m)
     loc_cfg = _form_factor_config(form_factor)
-    K = depth = None
+    K = depth = f = None
     if is_photo(source):
         rgb = read_photo(source)
         z = distance_m
@@ -165,6 +189,7 @@ def screws(
         from cellsight.cells.disassembly.overlay import write_overlay
 
         write_overlay(screws_overlay(rgb, res.screws), overlay)
+    write_recording(rerun, rerun_spawn, log_screws, f, rgb, res.doc)
     note = "" if res.doc["status"] == "ok" else " (no drive outline in view: pixel sizes only, default head-size range)"
     say(f"{len(res.screws)} screw(s){note}; wrote {out}")
 
@@ -178,12 +203,17 @@ def parts(
     model: Path = typer.Option(None, "--model", help="Parts model folder (default: the shipped rgb model)."),
     form_factor: str = typer.Option("auto", "--form-factor", help="Drive size for the scale from its outline: "
                                     "auto | 3.5 | 2.5."),
+    rerun: Path = typer.Option(None, "--rerun", help="Write a rerun recording (.rrd) here (docs/rerun.md)."),
+    rerun_spawn: bool = typer.Option(False, "--rerun-spawn", help="Open the recording in a rerun viewer, when one "
+                                     "can be started."),
 ) -> None:
     """Drive parts (the 12-class taxonomy) with masks in one image, plus the drive's outline and pixel scale."""
     from cellsight.cells.disassembly.parts_image import find_image_parts, parts_overlay
     from cellsight.cells.disassembly.photo import is_photo, read_photo
+    from cellsight.io.rerun import log_parts, require_rerun, write_recording
 
-    check_outputs({"parts JSON": out, "overlay": overlay}, [source])
+    check_outputs({"parts JSON": out, "overlay": overlay, "recording": rerun}, [source])
+    require_rerun(rerun, rerun_spawn)
     loc_cfg = _form_factor_config(form_factor)
     res = find_image_parts(read_photo(source) if is_photo(source) else source, model, loc_cfg)
     write_json(res.doc, out)
@@ -191,6 +221,7 @@ def parts(
         from cellsight.cells.disassembly.overlay import write_overlay
 
         write_overlay(parts_overlay(res), overlay)
+    write_recording(rerun, rerun_spawn, log_parts, None, res.rgb, res.doc)
     scale = res.doc["scale_px_per_mm"]
     say(f"{len(res.doc['parts'])} part(s) in the {res.doc['image']['width']}x{res.doc['image']['height']} image; "
         + (f"{scale:.3f} px/mm ({res.doc['scale_source']})" if scale is not None else
@@ -205,6 +236,8 @@ def _one_hdd(args: tuple) -> str:
 
 
 def register_sim(sim_app: typer.Typer) -> None:
+    from cellsight.cli.sim import RAY_HELP
+
     @sim_app.command("hdd")
     def sim_hdd(
         n: int = typer.Option(1, "--n", min=1, help="Scenes."),
@@ -216,6 +249,7 @@ def register_sim(sim_app: typer.Typer) -> None:
         table: str = typer.Option(None, "--table", help="flat, tilted or both (default)."),
         sensor: str = typer.Option("d405", "--sensor", help="Depth sensor of the 45-degree camera."),
         workers: int = typer.Option(1, "--workers", min=1),
+        ray: str | None = typer.Option(None, "--ray", metavar="local|ADDRESS", help=RAY_HELP),
     ) -> None:
         """Simulated hard drives (12 part classes, 7 brands, 6 stages) with gap/part/screw ground truth."""
         from cellsight.sim.scenes.hdd import HddConfig
@@ -227,7 +261,7 @@ def register_sim(sim_app: typer.Typer) -> None:
         cfg = HddConfig(sensor=sensor, **kw)
         out.mkdir(parents=True, exist_ok=True)
         jobs = [(out / f"scene_{i:05d}", seed, i, cfg) for i in range(start, start + n)]
-        run_jobs(_one_hdd, jobs, workers, "rendering drives")
+        run_jobs(_one_hdd, jobs, workers, "rendering drives", ray=ray, folders=True)
         say(f"wrote {n} drive scene(s) to {out}")
 
 

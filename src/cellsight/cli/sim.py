@@ -42,6 +42,14 @@ def _one_scan(args: tuple) -> str:
     return str(write_tuberack_scan(out, seed, i, config, rack, local))
 
 
+def one_pallet(args: tuple) -> str:
+    """A ``sim pallet`` job (module level, for worker processes and Ray tasks): (out, seed, index, PalletConfig)."""
+    from cellsight.sim.scenes.pallet import write_pallet_scene
+
+    out, seed, i, cfg = args
+    return str(write_pallet_scene(out, seed, i, cfg))
+
+
 @app.command("tuberack")
 def tuberack(
     n: int = typer.Option(1, "--n", min=1, help="Number of scenes."),

@@ -7,6 +7,7 @@ from pathlib import Path
 import typer
 
 from cellsight.cli.common import progress, say
+from cellsight.cli.sim import ray_option
 from cellsight.core.errors import UsageError
 
 app = typer.Typer(help="Train the models we ship (PyTorch on the CPU; exported to ONNX).", no_args_is_help=True)
@@ -170,6 +171,7 @@ def parts(
                                                  "anneals by elapsed time too."),
     resume: bool = typer.Option(False, "--resume", help="Reuse OUT/data and continue from OUT/checkpoint.pt."),
     workers: int = typer.Option(2, "--workers", min=1, help="Processes rendering the drives."),
+    ray: str | None = ray_option(),
     seed: int = typer.Option(0, "--seed", min=0),
     backbone: str = typer.Option("cnn", "--backbone", help="cnn (a strided conv pyramid; the shipped model, fewer "
                                  "FLOPs per step on a CPU) | vit (MaskNet's ViT + URD branches)."),
@@ -196,7 +198,7 @@ def parts(
 
     m = train(out, variant, drives, epochs, batch=batch, input_size=in_size, time_limit_min=time_limit,
               resume=resume, seed=seed, workers=workers, render_size=rsize, backbone=backbone, progress=progress,
-              log=say)
+              log=say, ray=ray)
     last = m["history"][-1]
     say(f"wrote {out}/masknet.onnx ({variant}, {m['params'] / 1e6:.2f} M parameters, {m['onnx_bytes'] / 1e6:.1f} MB; "
         f"rendering {m['parts']['render_s']:.0f} s + training {m['train_s'] / 60:.1f} min): validation F1 "

@@ -50,14 +50,19 @@ def occupancy(
                                "paper's whole-frame model; 5x10 racks only) | auto"),
     depth_model: Path | None = typer.Option(None, "--depth-model", help="Local Depth Anything V2 folder (RGB-only "
                                             "frames, learned method); default $CELLSIGHT_DEPTH_ANYTHING."),
+    rerun: Path | None = typer.Option(None, "--rerun", help="Write a rerun recording (.rrd) here (docs/rerun.md)."),
+    rerun_spawn: bool = typer.Option(False, "--rerun-spawn", help="Open the recording in a rerun viewer, when one "
+                                     "can be started."),
 ) -> None:
     """Localise the rack and decide which slots hold a tube."""
     import open3d  # noqa: F401  (imported here so the reported timings are the algorithm's, not the import's)
 
     from cellsight.cells.tuberack import draw_occupancy, estimate_occupancy
     from cellsight.core.frame import load_frame
+    from cellsight.io.rerun import log_occupancy, require_rerun, write_recording
 
-    check_outputs({"result JSON": out, "overlay": overlay}, [frame_dir, rack])
+    check_outputs({"result JSON": out, "overlay": overlay, "recording": rerun}, [frame_dir, rack])
+    require_rerun(rerun, rerun_spawn)
     model = load_rack(frame_dir, rack)
     frame = load_frame(frame_dir)
     res = estimate_occupancy(frame, model, method, depth_model=depth_model)
@@ -67,6 +72,7 @@ def occupancy(
     write_json(data, out)
     if overlay is not None:
         write_png(overlay, draw_occupancy(frame, model, res))
+    write_recording(rerun, rerun_spawn, log_occupancy, frame, data, model)
     if res.status != "ok":
         fail(res.status, res.message)
     n = f"{int(res.occupancy.sum())}/{res.occupancy.size} slots occupied"
@@ -87,17 +93,24 @@ def analyze(
     library: Path | None = typer.Option(None, "--library", help="Type library (SQLite); created when missing."),
     out: Path | None = typer.Option(None, "--out", help="Write the result JSON here."),
     scan_id: str | None = typer.Option(None, "--scan-id", help="Id stored with the observations (default: path)."),
+    rerun: Path | None = typer.Option(None, "--rerun", help="Write a rerun recording (.rrd) here (docs/rerun.md)."),
+    rerun_spawn: bool = typer.Option(False, "--rerun-spawn", help="Open the recording in a rerun viewer, when one "
+                                     "can be started."),
 ) -> None:
     """Occupancy, cap measurements and tube types (zero-shot, growing the library)."""
     import open3d  # noqa: F401  (timings below are the algorithm's, not the import's)
 
-    from cellsight.cells.tuberack.analyze import analyze_scan
+    from cellsight.cells.tuberack.analyze import analyze_scan, load_scan
+    from cellsight.io.rerun import log_analysis, require_rerun, write_recording
 
-    check_outputs({"result JSON": out, "type library": library}, [scan, rack])
+    check_outputs({"result JSON": out, "type library": library, "recording": rerun}, [scan, rack])
+    require_rerun(rerun, rerun_spawn)
     model = load_rack(scan, rack)
     # The library is opened (and created) by analyze_scan only once the scan has a trustworthy result.
     res = analyze_scan(scan, model, library, scan_id)
     write_json(res, out)
+    if rerun is not None or rerun_spawn:
+        write_recording(rerun, rerun_spawn, log_analysis, *load_scan(scan), res, model)
     if res["status"] != "ok":
         fail(res["status"], res["message"])
     occupied = [s for s in res["slots"] if s["occupied"]]
@@ -125,18 +138,24 @@ def scan(
     tubes: str = typer.Option("10:50", "--tubes", help="Tubes in the simulated rack, N or MIN:MAX."),
     types: str = typer.Option("1:4", "--types", help="Tube types, N or MIN:MAX."),
     planner: str = typer.Option("planned", "--planner", help="planned (few views, short tour) | raster (per slot)"),
+    rerun: Path | None = typer.Option(None, "--rerun", help="Write a rerun recording (.rrd) here (docs/rerun.md)."),
+    rerun_spawn: bool = typer.Option(False, "--rerun-spawn", help="Open the recording in a rerun viewer, when one "
+                                     "can be started."),
 ) -> None:
     """Active scan: global view, occupancy, view planning, in-hand views; writes a scan folder + motion time."""
     from cellsight.cli.sim import parse_range
     from cellsight.core.errors import UsageError
     from cellsight.hw.sim_scan import simulated_scan
+    from cellsight.io.rerun import recording, require_rerun
     from cellsight.sim.scenes.tuberack import TubeRackConfig
 
     if not sim:
         raise UsageError("only the simulated scan exists so far: pass --sim (real robots: see docs/tuberack.md)")
     cfg = TubeRackConfig(tubes=parse_range(tubes, "tubes", 0, 50), types=parse_range(types, "types", 1))
+    check_outputs({"recording": rerun}, [], {"scan folder": out})
+    require_rerun(rerun, rerun_spawn)
     output_dir(out, "scan folder")
-    with output_errors(out):
-        s = simulated_scan(out, seed, index, cfg, planner=planner)
+    with output_errors(out), recording(rerun, rerun_spawn) as rec:
+        s = simulated_scan(out, seed, index, cfg, planner=planner, recorder=rec)
     say(f"{planner} scan: {s['views']} local views, robot motion {s['motion_s']:.1f} s "
         f"(global view: {s['status']}); wrote {out}")

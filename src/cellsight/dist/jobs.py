@@ -24,6 +24,8 @@ INSTALL_HINT = "install the dist extra: pip install 'cellsight[dist]'"
 #: Ray tasks in flight per CPU of the cluster: enough to keep every worker busy, few enough that results (which may
 #: be large arrays) do not pile up in the object store before the driver takes them.
 _IN_FLIGHT_PER_CPU = 2
+#: Seconds to wait for a TCP connection to a cluster address before saying it is unreachable.
+CONNECT_TIMEOUT_S = 5.0
 
 
 class JobError(CellsightError):
@@ -43,6 +45,25 @@ def _one_line(e: BaseException) -> str:
     return f"{e.__class__.__name__}: {lines[0] if lines else ''}"
 
 
+def check_reachable(address: str, timeout_s: float = CONNECT_TIMEOUT_S) -> None:
+    """InputError (one line) when ``address`` (``ray://host:port`` or ``host:port``) takes no TCP connection within
+    ``timeout_s``: ray.init itself waits minutes for a GCS that is not there. ``auto`` and ``local`` pass."""
+    import socket
+
+    if address in ("auto", "local"):
+        return
+    hostport = address.removeprefix("ray://").rstrip("/")
+    host, sep, port = hostport.rpartition(":")
+    if not sep or not host or not port.isdigit():
+        raise UsageError(f"--ray: {address!r} is not local, auto, ray://HOST:PORT or HOST:PORT")
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=timeout_s).close()
+    except OSError as e:
+        reason = "timed out" if isinstance(e, TimeoutError) else (e.strerror or e.__class__.__name__)
+        raise InputError(f"could not connect to the Ray cluster at {address!r} ({reason}); is the head node up and "
+                         f"the port open?") from None
+
+
 @contextmanager
 def ray_session(address: str, workers: int = 1) -> Iterator[Any]:
     """Connect to Ray for the duration of the block and yield the ``ray`` module. ``address`` is ``local`` (start a
@@ -55,7 +76,9 @@ def ray_session(address: str, workers: int = 1) -> Iterator[Any]:
     if ray.is_initialized():
         yield ray
         return
-    local = address.strip() == "local"
+    address = address.strip()
+    local = address == "local"
+    check_reachable(address)
     kw: dict[str, Any] = {"num_cpus": max(1, workers), "include_dashboard": False} if local else {"address": address}
     # Our package on the workers: installed on every node (docs/ray.md); a source checkout on a local cluster gets
     # PYTHONPATH from this process's environment, inherited by the raylet.
@@ -114,6 +137,16 @@ def _pool_map(fn: Callable[[J], R], jobs: Sequence[J], workers: int,
             if on_done is not None:
                 on_done(i, results[i])
     return results
+
+
+def ticker(progress: Any, total: int, description: str) -> Any:
+    """An ``on_done`` callback for ``map_jobs`` that advances a ``progress(items, total, description)`` iterator
+    (the CLI's bar) once per finished job; None without ``progress``."""
+    if progress is None or total == 0:
+        return None
+    bar = progress(iter(range(total)), total, description)
+    next(bar, None)  # shows the bar at 0
+    return lambda _i, _r: next(bar, None)
 
 
 def map_jobs(fn: Callable[[J], R], jobs: Sequence[J], *, workers: int = 1, ray: str | None = None,

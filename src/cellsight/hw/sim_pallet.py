@@ -30,6 +30,7 @@ from cellsight.core.errors import UsageError
 from cellsight.core.geometry import backproject_pixels, transform_points
 from cellsight.core.transforms import invert, make_transform, rotation_about
 from cellsight.hw.pallet_cell import Conveyor, CycleModel, MagneticGripper, TransferPlatform
+from cellsight.io.rerun import Recorder, log_pick
 from cellsight.sim.scenes.pallet import PalletScene, sensor_rng
 from cellsight.sim.sensors import get_sensor
 
@@ -188,8 +189,12 @@ def _setup(ps: PalletScene, c: LoopConfig) -> _Cell:
 
 
 def run_pallet(ps: PalletScene, config: LoopConfig | None = None, pallet: int = 0,
-               on_record: Callable[[dict[str, Any]], None] | None = None) -> PalletRun:
-    """Empty ``ps`` (or its top ``layers_to_clear`` layers) with the loop; mutates ``ps.present``."""
+               on_record: Callable[[dict[str, Any]], None] | None = None, recorder: Recorder | None = None
+               ) -> PalletRun:
+    """Empty ``ps`` (or its top ``layers_to_clear`` layers) with the loop; mutates ``ps.present``.
+
+    ``recorder`` (``cellsight.io.rerun``): each attempt as a step (the capture it was planned on, the plan, the tool
+    at the grasp point); the loop and its records are the same with or without it."""
     c = config or LoopConfig()
     cell = _setup(ps, c)
     conveyor, records, st = Conveyor(), [], _LoopState()
@@ -213,6 +218,8 @@ def run_pallet(ps: PalletScene, config: LoopConfig | None = None, pallet: int = 
         records.append(rec)
         if on_record:
             on_record(rec)
+        if recorder is not None:
+            log_pick(recorder, cap.frame, plan.to_json(), rec, ps.T_world_robot)
         if st.halted:
             break
     else:

@@ -15,6 +15,7 @@ from cellsight.core.errors import UsageError
 from cellsight.core.rack import RackModel
 from cellsight.core.transforms import invert
 from cellsight.hw.motion import MotionModel, TimedArm
+from cellsight.io.rerun import Recorder, log_occupancy, log_scan_view
 from cellsight.sim.capture import capture, write_capture
 from cellsight.sim.render import Renderer
 from cellsight.sim.scenes.tuberack import TubeRackConfig, make_tuberack_scene
@@ -24,12 +25,15 @@ PLANNERS = ("planned", "raster")
 
 
 def simulated_scan(out_dir: str | Path, seed: int, index: int = 0, config: TubeRackConfig | None = None,
-                   rack: RackModel | None = None, planner: str = "planned", model: MotionModel = MotionModel()
-                   ) -> dict[str, Any]:
+                   rack: RackModel | None = None, planner: str = "planned", model: MotionModel = MotionModel(),
+                   recorder: Recorder | None = None) -> dict[str, Any]:
     """Run the loop on simulated scene (seed, index); writes global/, local/vNN/, rack.yaml, gt.json, scan.json.
 
     A local view's meta.json holds only what the robot knows: the slots the view ``covers`` and ``checks``; all
-    ground truth (per view: ``T_world_camera``, ``cap_center_px``, ``cap_visible``) is in gt.json's ``views``."""
+    ground truth (per view: ``T_world_camera``, ``cap_center_px``, ``cap_visible``) is in gt.json's ``views``.
+
+    ``recorder`` (``cellsight.io.rerun``): the global view and its occupancy, then each local view as a step of the
+    robot's motion time; the files written are the same with or without it."""
     if planner not in PLANNERS:
         raise UsageError(f"unknown planner {planner!r}; choose planned or raster")
     trs = make_tuberack_scene(seed, index, config, rack)
@@ -44,6 +48,8 @@ def simulated_scan(out_dir: str | Path, seed: int, index: int = 0, config: TubeR
     gt = trs.ground_truth()
     gt["views"] = {"global": trs.view_ground_truth(gview, gcap.instance_ids)}
     occ = estimate_occupancy(gcap.frame, rack, "auto")
+    if recorder is not None:
+        log_occupancy(recorder, gcap.frame, occ.to_json(), rack)
     summary: dict[str, Any] = {"planner": planner, "status": occ.status, "views": 0, "motion_s": 0.0}
     if occ.status == "ok" and occ.pose is not None:
         T_world_rack = gview.T_world_camera @ occ.pose.T_camera_rack
@@ -61,6 +67,8 @@ def simulated_scan(out_dir: str | Path, seed: int, index: int = 0, config: TubeR
             # The plan goes into the view's meta.json (a robot knows it); ground truth goes into gt.json only.
             write_capture(cap, out / view.name, {"covers": [list(s) for s in covers], "checks": [list(s) for s in chk]})
             gt["views"][view.name] = trs.view_ground_truth(view, cap.instance_ids)
+            if recorder is not None:
+                log_scan_view(recorder, cap.frame, view.name, arm.elapsed_s)
         summary.update(views=len(plan.centers_rack), motion_s=round(arm.elapsed_s, 3), plan=plan.to_json())
     rack.to_yaml(out / "rack.yaml")
     (out / "gt.json").write_text(json.dumps(gt, indent=1) + "\n")

@@ -17,7 +17,6 @@ model resizes any frame at inference (the benchmark feeds 1024 x 768 renders).
 from __future__ import annotations
 
 import json
-import os
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -94,11 +93,14 @@ def _render(job: tuple[Path, int, int, Any, str]) -> str:
 
 
 def simulate_drives(root: str | Path, n: int, variant: str, image_size: tuple[int, int] = DEFAULT_INPUT_SIZE,
-                    seed: int = TRAIN_SEED, workers: int = 1, progress: Callable | None = None) -> list[Path]:
+                    seed: int = TRAIN_SEED, workers: int = 1, progress: Callable | None = None,
+                    ray: str | None = None) -> list[Path]:
     """Render ``n`` training drives (only the variant's camera) as ``root/drive_NNNNN/{top|rgbd}/``; drives already
-    there (gt.json written) are kept, so a second call or ``--resume`` reuses them. Returns the frame folders."""
-    from concurrent.futures import ProcessPoolExecutor
-    from multiprocessing import get_context
+    there (gt.json written) are kept, so a second call or ``--resume`` reuses them. Returns the frame folders.
+    The drives render in ``workers`` processes, or as Ray tasks with ``ray`` (local or a cluster address; the
+    files come back here), the same bytes either way: drive k is seeded from (seed, its index) only."""
+    from cellsight.dist.files import map_folder_jobs
+    from cellsight.dist.jobs import ticker
 
     view, _ = check_variant(variant)
     root = Path(root)
@@ -107,16 +109,7 @@ def simulate_drives(root: str | Path, n: int, variant: str, image_size: tuple[in
             if not (root / f"drive_{k:05d}" / "gt.json").is_file()]
     if jobs:
         desc = f"rendering {len(jobs)} drives ({view} camera, seed {seed})"
-        workers = max(1, min(workers, os.cpu_count() or 1, len(jobs)))
-        if workers == 1:
-            it = (_render(j) for j in jobs)
-            for _ in (it if progress is None else progress(it, len(jobs), desc)):
-                pass
-        else:  # 'spawn': Open3D's thread pool does not survive fork safely
-            with ProcessPoolExecutor(workers, mp_context=get_context("spawn")) as ex:
-                it = ex.map(_render, jobs, chunksize=4)
-                for _ in (it if progress is None else progress(it, len(jobs), desc)):
-                    pass
+        map_folder_jobs(_render, jobs, workers=workers, ray=ray, on_done=ticker(progress, len(jobs), desc))
     frames = [p for p in find_frames(root) if p.name == view and p.parent.name < f"drive_{n:05d}"]
     return frames
 
@@ -125,13 +118,14 @@ def train(out_dir: str | Path, variant: str = "rgb", drives: int = DEFAULT_DRIVE
           batch: int = 8, input_size: tuple[int, int] = DEFAULT_INPUT_SIZE,
           time_limit_min: float | None = DEFAULT_TIME_LIMIT_MIN, resume: bool = False, seed: int = 0,
           workers: int = 2, model_config: MaskNetConfig | None = None, render_size: tuple[int, int] | None = None,
-          backbone: str | None = None, progress: Callable | None = None, log: Callable = print) -> dict[str, Any]:
+          backbone: str | None = None, progress: Callable | None = None, log: Callable = print,
+          ray: str | None = None) -> dict[str, Any]:
     """Simulate ``drives`` training drives under ``out_dir/data``, train MaskNet on them (validation: the last
     10 % of the drives) and write ``masknet.onnx``, ``masknet.json``, ``metrics.json`` (with a ``parts`` entry: the
     split) and a parts MODEL_CARD.md into ``out_dir``. ``model_config`` replaces the lite base (tests use a tiny
     one); its input size is replaced by ``input_size``. ``render_size`` (W, H) renders the drives at another size
-    than the input (the dataset then resizes them as inference does; memory grows with its area). Returns the
-    metrics."""
+    than the input (the dataset then resizes them as inference does; memory grows with its area). ``ray`` renders
+    the drives as Ray tasks (``simulate_drives``); training runs here. Returns the metrics."""
     from cellsight.train.masknet import train as train_masknet
 
     view, _ = check_variant(variant)
@@ -142,7 +136,7 @@ def train(out_dir: str | Path, variant: str = "rgb", drives: int = DEFAULT_DRIVE
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
     rsize = tuple(render_size) if render_size else cfg.input_size
-    frames = simulate_drives(out / "data", drives, variant, rsize, TRAIN_SEED, workers, progress)
+    frames = simulate_drives(out / "data", drives, variant, rsize, TRAIN_SEED, workers, progress, ray)
     t_render = time.time() - t0
     log(f"{len(frames)} {view} frames rendered or reused in {t_render:.0f} s "
         f"({t_render / max(drives, 1):.2f} s per drive)")
