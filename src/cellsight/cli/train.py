@@ -166,9 +166,10 @@ def parts(
                              "of 32."),
     render_size: str = typer.Option(None, "--render-size", help="Render the drives at WxH instead of --size "
                                     "(resized for training as at inference)."),
-    time_limit: float | None = typer.Option(52.0, "--time-limit", min=0.1,
-                                            help="Minutes of training (rendering not counted); the learning rate "
-                                                 "anneals by elapsed time too."),
+    time_limit: float | None = typer.Option(None, "--time-limit", min=0.1,
+                                            help="A safety net: stop after this many minutes of training (rendering "
+                                                 "not counted; the learning rate then anneals by elapsed time too, so "
+                                                 "the weights depend on the machine). Default: --epochs bound it."),
     resume: bool = typer.Option(False, "--resume", help="Reuse OUT/data and continue from OUT/checkpoint.pt."),
     workers: int = typer.Option(2, "--workers", min=1, help="Processes rendering the drives."),
     ray: str | None = ray_option(),
@@ -177,7 +178,7 @@ def parts(
                                  "FLOPs per step on a CPU) | vit (MaskNet's ViT + URD branches)."),
 ) -> None:
     """MaskNet for the 12 HDD part classes on simulated drives (5 training brands; 2 brands and bent lids held
-    out for `bench disassembly-parts`); defaults fit in about an hour on 2 cores."""
+    out for `bench disassembly-parts`); bounded by --epochs (about an hour on 2 cores for the rgb defaults)."""
     from cellsight.train.parts import check_variant
 
     check_variant(variant)
@@ -198,7 +199,7 @@ def parts(
 
     m = train(out, variant, drives, epochs, batch=batch, input_size=in_size, time_limit_min=time_limit,
               resume=resume, seed=seed, workers=workers, render_size=rsize, backbone=backbone, progress=progress,
-              log=say, ray=ray)
+              log=say, ray=ray, command=command_line())
     last = m["history"][-1]
     say(f"wrote {out}/masknet.onnx ({variant}, {m['params'] / 1e6:.2f} M parameters, {m['onnx_bytes'] / 1e6:.1f} MB; "
         f"rendering {m['parts']['render_s']:.0f} s + training {m['train_s'] / 60:.1f} min): validation F1 "

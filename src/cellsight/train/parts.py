@@ -42,7 +42,7 @@ DEFAULT_INPUT_SIZE = (512, 384)  # (W, H): the drives' 4:3 aspect, multiples of 
 #: the held-out drives, BENCHMARKS.md).
 DEFAULT_DRIVES = 1000
 DEFAULT_EPOCHS = 28
-DEFAULT_TIME_LIMIT_MIN = 52.0
+DEFAULT_TIME_LIMIT_MIN = None  # epoch-bounded by default: the same command gives the same weights anywhere
 
 
 def check_variant(variant: str) -> tuple[str, str]:
@@ -119,7 +119,7 @@ def train(out_dir: str | Path, variant: str = "rgb", drives: int = DEFAULT_DRIVE
           time_limit_min: float | None = DEFAULT_TIME_LIMIT_MIN, resume: bool = False, seed: int = 0,
           workers: int = 2, model_config: MaskNetConfig | None = None, render_size: tuple[int, int] | None = None,
           backbone: str | None = None, progress: Callable | None = None, log: Callable = print,
-          ray: str | None = None) -> dict[str, Any]:
+          ray: str | None = None, command: str | None = None) -> dict[str, Any]:
     """Simulate ``drives`` training drives under ``out_dir/data``, train MaskNet on them (validation: the last
     10 % of the drives) and write ``masknet.onnx``, ``masknet.json``, ``metrics.json`` (with a ``parts`` entry: the
     split) and a parts MODEL_CARD.md into ``out_dir``. ``model_config`` replaces the lite base (tests use a tiny
@@ -141,7 +141,8 @@ def train(out_dir: str | Path, variant: str = "rgb", drives: int = DEFAULT_DRIVE
     log(f"{len(frames)} {view} frames rendered or reused in {t_render:.0f} s "
         f"({t_render / max(drives, 1):.2f} s per drive)")
     m = train_masknet(out, cfg, epochs=epochs, batch=batch, seed=seed, data_dirs=[out / "data"],
-                      preset=HDD_PARTS, resume=resume, time_limit_min=time_limit_min, progress=progress, log=log)
+                      preset=HDD_PARTS, resume=resume, time_limit_min=time_limit_min, progress=progress, log=log,
+                      command=command)
     m["parts"] = {"variant": variant, "view": view, "drives": drives, "train_seed": TRAIN_SEED,
                   "brands": list(TRAIN_BRANDS), "heldout_brands": list(HELDOUT_BRANDS),
                   "heldout_damage": HELDOUT_DAMAGE, "damaged_p": TRAIN_DAMAGED_P, "misplaced_p": TRAIN_MISPLACED_P,
@@ -165,6 +166,8 @@ def write_parts_card(path: Path, m: dict[str, Any]) -> None:
     bb = f" --backbone {c.get('backbone', 'vit')}"
     if m.get("time_limit_min") is not None:
         bb += f" --time-limit {m['time_limit_min']:g}"
+    cmd = m.get("command") or f"cellsight train parts --variant {p['variant']} --drives {p['drives']} --epochs " \
+                              f"{m['epochs']}{bb}"
     path.write_text(f"""# masknet.onnx — HDD part segmentation, `{p['variant']}` variant (MaskNet {c['name']})
 
 - **Task**: instance masks of the 12 hard-drive part classes ({', '.join(c['class_names'])}) in frames of {cam}.
@@ -179,7 +182,7 @@ def write_parts_card(path: Path, m: dict[str, Any]) -> None:
   removed part on top p = {p['misplaced_p']}. Held out for `cellsight bench disassembly-parts`: brands
   {', '.join(p['heldout_brands'])} and the damage setting `{p['heldout_damage']}` (bent lid).
   Augmentation: horizontal flip p = 0.5, colour jitter +-15 %, depth noise sigma 0.01 m (rgbxyz).
-- **Training**: `cellsight train parts --variant {p['variant']} --drives {p['drives']} --epochs {m['epochs']}{bb}`:
+- **Training**: `{cmd}`:
   SGD momentum {m['momentum']} (Nesterov), weight decay {m['weight_decay']}, lr {m['lr0']} -> {m['lrf']}, batch
   {m['batch']}, {m['epochs_run']} epochs run, seed {m['seed']}, torch {m['torch']}, CPU; rendering {p['render_s']} s +
   training {m['train_s'] / 60:.1f} min, {m['date']}.
