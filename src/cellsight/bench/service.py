@@ -201,7 +201,10 @@ def run(out_dir: str | Path, seed: int = 0, requests: int = 200, timing_runs: in
     srv = Server(data, seed)
     try:
         url = srv.url + "/v1/tuberack/occupancy"
-        _timed_posts(url, body, ctype, 3)
+        _timed_posts(url, body, ctype, 20)  # warm-up: caches, the thread pool, the allocator's arenas
+        rss0 = srv.rss_mb()
+        _timed_posts(url, body, ctype, requests)
+        rss1 = srv.rss_mb()
         local, http = [], []
         for _ in range(timing_runs):  # interleaved, so that a load on the machine hits both alike
             local += in_process_ms(frame, out / "occupancy.json", 1)
@@ -210,9 +213,6 @@ def run(out_dir: str | Path, seed: int = 0, requests: int = 200, timing_runs: in
             t = time.perf_counter()
             codes = list(ex.map(lambda _: _request(url, body, ctype)[0], range(20)))
             concurrent_s = time.perf_counter() - t
-        rss0 = srv.rss_mb()
-        _timed_posts(url, body, ctype, requests)
-        rss1 = srv.rss_mb()
     finally:
         srv.stop()
     dur = durability(out / "data_kill", body, ctype, seed)
@@ -220,7 +220,7 @@ def run(out_dir: str | Path, seed: int = 0, requests: int = 200, timing_runs: in
          "in_process_ms": round(float(np.median(local)), 1), "request_ms": round(float(np.median(http)), 1),
          "ratio": round(float(np.median(http) / np.median(local)), 3), "target_ratio": 1.2,
          "concurrent_20": {"answered": codes.count(200), "wall_s": round(concurrent_s, 2)},
-         "memory_mb": {"after_warmup": round(rss0, 1), f"after_{requests}_more": round(rss1, 1),
+         "memory_mb": {"after_20_warmup": round(rss0, 1), f"after_{requests}_more": round(rss1, 1),
                        "growth": round(rss1 - rss0, 1), "target_growth": 50},
          "kill9": dur, "machine": f"{os.cpu_count()} CPUs", "date": time.strftime("%Y-%m-%d")}
     (out / "summary.json").write_text(json.dumps(s, indent=1) + "\n")

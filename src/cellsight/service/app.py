@@ -14,7 +14,7 @@ from typing import Any
 
 from fastapi import FastAPI, Request
 from fastapi.exceptions import RequestValidationError
-from fastapi.responses import FileResponse, JSONResponse
+from fastapi.responses import FileResponse, JSONResponse, Response
 from fastapi.staticfiles import StaticFiles
 from pydantic import BaseModel
 from starlette.concurrency import run_in_threadpool
@@ -22,7 +22,7 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 
 from cellsight import __version__
 from cellsight.core.errors import CellsightError, InputError, UsageError
-from cellsight.service.store import CELLS, NotFound
+from cellsight.service.store import CELLS, FRAME_FILES, RESULT, NotFound
 from cellsight.service.vision import ServiceConfig, VisionService
 
 STATIC = Path(__file__).parent / "static"
@@ -32,6 +32,12 @@ OPEN_PATHS = ("/healthz",)
 
 class TooLarge(InputError):
     pass
+
+
+def _json(doc: dict[str, Any]) -> Response:
+    """A result document as JSON, serialised once with json.dumps (FastAPI's encoder walks every value in Python:
+    tens of ms for a plan's masks)."""
+    return Response(json.dumps(doc), media_type="application/json")
 
 
 def _one_line(text: Any) -> str:
@@ -176,9 +182,9 @@ def _auth(app: FastAPI, token: str | None) -> None:
 
 def _frame_routes(app: FastAPI, svc: VisionService, limit: int) -> None:
     def route(path: str, kind: str, summary: str) -> None:
-        async def endpoint(request: Request) -> dict[str, Any]:
+        async def endpoint(request: Request) -> Response:
             files, capture = await _frame_request(request, limit)
-            return await run_in_threadpool(svc.run, kind, files, capture)
+            return _json(await run_in_threadpool(svc.run, kind, files, capture))
 
         endpoint.__name__ = f"post_{kind}"
         app.post(path, summary=summary, description=(
@@ -193,7 +199,7 @@ def _frame_routes(app: FastAPI, svc: VisionService, limit: int) -> None:
     route("/v1/disassembly/screws", "screws", "Screw heads (disassembly screws)")
 
     @app.post("/v1/tuberack/scan", summary="Active scan with the configured camera/arm, then analyze")
-    async def scan(request: Request) -> dict[str, Any]:
+    async def scan(request: Request) -> Response:
         body = await _body(request, 1 << 16)
         try:
             d = json.loads(body) if body.strip() else {}
@@ -205,7 +211,7 @@ def _frame_routes(app: FastAPI, svc: VisionService, limit: int) -> None:
         for name, v in (("seed", seed), ("index", index)):
             if v is not None and (not isinstance(v, int) or isinstance(v, bool) or not 0 <= v < 2**31):
                 raise InputError(f"{name} must be an integer 0..2^31-1")
-        return await run_in_threadpool(svc.scan, seed, index)
+        return _json(await run_in_threadpool(svc.scan, seed, index))
 
 
 def _result_routes(app: FastAPI, svc: VisionService) -> None:
@@ -218,8 +224,8 @@ def _result_routes(app: FastAPI, svc: VisionService) -> None:
         return {"results": [r.to_json() for r in svc.store.list(cell, limit)]}
 
     @app.get("/v1/results/{result_id}", summary="One stored result (the CLI's JSON plus id, cell, kind, created)")
-    def result(result_id: str) -> dict[str, Any]:
-        return svc.store.get(result_id)
+    def result(result_id: str) -> Response:
+        return Response(svc.store.file(result_id, RESULT).read_bytes(), media_type="application/json")
 
     @app.get("/v1/results/{result_id}/overlay.png", summary="The result's overlay image")
     def overlay(result_id: str) -> FileResponse:
@@ -228,6 +234,8 @@ def _result_routes(app: FastAPI, svc: VisionService) -> None:
     @app.get("/v1/results/{result_id}/frame/{name}", summary="The result's input frame: rgb.png, depth.png, "
              "camera.json")
     def frame_file(result_id: str, name: str) -> FileResponse:
+        if name not in FRAME_FILES:
+            raise NotFound(f"no frame file {name!r} (one of {', '.join(FRAME_FILES)})")
         path = svc.store.file(result_id, name)
         return FileResponse(path, media_type="application/json" if name.endswith(".json") else "image/png")
 

@@ -164,7 +164,7 @@ class ResultStore:
 
     def file(self, result_id: str, name: str) -> Path:
         """The stored file ``name`` (one of FRAME_FILES or the overlay) of a result; NotFound otherwise."""
-        if name not in (*FRAME_FILES, OVERLAY):
+        if name not in (*FRAME_FILES, OVERLAY, RESULT):
             raise NotFound(f"no file {name!r} (one of {', '.join((*FRAME_FILES, OVERLAY))})")
         path = self.results / check_id(result_id) / name
         if not path.is_file():
