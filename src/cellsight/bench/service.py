@@ -188,7 +188,20 @@ def durability(data: Path, body: bytes, ctype: str, seed: int, scans: tuple[byte
             "staging_left": len([p for p in (data / "results").iterdir() if p.name.startswith(".")])}
 
 
-def run(out_dir: str | Path, seed: int = 0, requests: int = 200, timing_runs: int = 15) -> dict[str, Any]:
+def kill_points(data: Path, body: bytes, ctype: str, seed: int, kills: int) -> dict[str, Any]:
+    """``durability`` ``kills`` times on one data folder, each kill after a seeded random number of answers (1-8)."""
+    rng = np.random.default_rng([seed, 77])
+    rows = [durability(data, body, ctype, seed, posts=10, kill_after=int(rng.integers(1, 9))) for _ in range(kills)]
+    return {"kills": kills, "answered_before_kill": sum(r["answered_before_kill"] for r in rows),
+            "lost": sum(r["lost"] for r in rows), "stored_after_restart": rows[-1]["stored_after_restart"],
+            "library_integrity": "ok" if all(r["library_integrity"] == "ok" for r in rows) else
+            next(r["library_integrity"] for r in rows if r["library_integrity"] != "ok"),
+            "types_after_restart": rows[-1]["types_after_restart"],
+            "staging_left": sum(r["staging_left"] for r in rows)}
+
+
+def run(out_dir: str | Path, seed: int = 0, requests: int = 200, timing_runs: int = 15, kills: int = 1
+        ) -> dict[str, Any]:
     from cellsight.sim.scenes.tuberack import TubeRackConfig, write_tuberack_scan
 
     out = Path(out_dir)
@@ -215,7 +228,7 @@ def run(out_dir: str | Path, seed: int = 0, requests: int = 200, timing_runs: in
             concurrent_s = time.perf_counter() - t
     finally:
         srv.stop()
-    dur = durability(out / "data_kill", body, ctype, seed)
+    dur = kill_points(out / "data_kill", body, ctype, seed, kills)
     s = {"seed": seed, "frame": "848x480 simulated rack (D405-like)",
          "in_process_ms": round(float(np.median(local)), 1), "request_ms": round(float(np.median(http)), 1),
          "ratio": round(float(np.median(http) / np.median(local)), 3), "target_ratio": 1.2,

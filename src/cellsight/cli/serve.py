@@ -71,14 +71,15 @@ def register_bench(bench_app: typer.Typer) -> None:
         seed: int = typer.Option(0, "--seed", min=0, help="Seed of the simulated rack frame."),
         requests: int = typer.Option(200, "--requests", min=1, help="Sequential requests of the memory check."),
         runs: int = typer.Option(15, "--runs", min=1, help="Timed requests (median)."),
+        kills: int = typer.Option(1, "--kills", min=1, help="kill -9 points (each: restart and check)."),
     ) -> None:
         """The vision server: request latency vs in-process, 20 concurrent clients, memory, kill -9 durability."""
         from cellsight.bench.service import run
 
-        s = run(out, seed, requests, runs)
+        s = run(out, seed, requests, runs, kills)
         m, k = s["memory_mb"], s["kill9"]
         say(f"occupancy {s['frame']}: request {s['request_ms']:.0f} ms vs in-process {s['in_process_ms']:.0f} ms "
             f"(ratio {s['ratio']:.2f}, target <= 1.2); 20 concurrent: {s['concurrent_20']['answered']}/20 answered "
             f"in {s['concurrent_20']['wall_s']:.1f} s; memory +{m['growth']:.1f} MB over {requests} requests "
-            f"(target <= 50); kill -9: {k['lost']} of {k['answered_before_kill']} answered results lost, library "
-            f"{k['library_integrity']}; wrote {out / 'summary.json'}")
+            f"(target <= 50); kill -9 x{k['kills']}: {k['lost']} of {k['answered_before_kill']} answered results lost, "
+            f"library {k['library_integrity']}; wrote {out / 'summary.json'}")
