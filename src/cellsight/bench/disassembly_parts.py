@@ -11,6 +11,11 @@ Ground truth: every part instance with >= 50 visible pixels (``segment.data.MIN_
 
 Subsets (images): ``clean`` (no damage, nothing on top), ``damaged`` (bent lid or missing part), ``bent_lid``,
 ``occluded`` (a removed part lying on the drive), plus per stage and per brand.
+
+``appearance`` (issue #22 item 5): ``classic`` renders the held-out drives in the look the shipped models were
+trained on (the in-distribution row, today's figures); ``shifted`` renders the same drives in the held-out look of
+``sim/scenes/hdd_appearance.py`` (background families, lighting model and camera responses never used in
+training); ``both`` scores the two and reports the gap (relative drop of mask AP), the number to shrink.
 """
 
 from __future__ import annotations
@@ -24,6 +29,7 @@ from typing import Any
 
 import numpy as np
 
+from cellsight.bench.hdd_appearance import appearance_gap, check_appearance, scenes_dir
 from cellsight.core.errors import InputError, UsageError
 from cellsight.train.parts import HELDOUT_BRANDS, HELDOUT_DAMAGE, VARIANTS, check_variant
 
@@ -41,11 +47,12 @@ TARGETS = {"mask_ap": 70.0, "ms_per_1024px_image": 300.0}
 AP_CONF = 0.01
 
 
-def eval_scene_config(image_size: tuple[int, int] = EVAL_IMAGE_SIZE, sensor: str = "d405") -> Any:
+def eval_scene_config(image_size: tuple[int, int] = EVAL_IMAGE_SIZE, sensor: str = "d405",
+                      appearance: str = "classic") -> Any:
     from cellsight.sim.scenes.hdd import HddConfig
 
     return HddConfig(brands=HELDOUT_BRANDS, damaged_p=EVAL_DAMAGED_P, misplaced_p=EVAL_MISPLACED_P,
-                     image_size=image_size, sensor=sensor)
+                     image_size=image_size, sensor=sensor, appearance=appearance)
 
 
 def resolve_model(model: str | Path | None, variant: str | None) -> tuple[Path, str]:
@@ -84,18 +91,20 @@ def _table(m: dict[str, Any]) -> dict[str, Any]:
 
 
 def render_eval(out: Path, n: int, view: str, image_size: tuple[int, int] = EVAL_IMAGE_SIZE,
-                progress: Callable[[Iterable[Any], int, str], Iterable[Any]] | None = None) -> list[Path]:
-    """Held-out drives ``out/scenes/drive_NNNNN`` (only ``view`` rendered; kept for a rerun)."""
+                progress: Callable[[Iterable[Any], int, str], Iterable[Any]] | None = None,
+                appearance: str = "classic") -> list[Path]:
+    """Held-out drives ``scenes_dir(out, appearance)/drive_NNNNN`` (only ``view`` rendered; kept for a rerun)."""
     from dataclasses import replace
 
     from cellsight.sim.scenes.hdd import write_hdd_scene
     from cellsight.sim.scenes.hdd_parts import STAGES
 
-    cfg = eval_scene_config(image_size)
+    cfg = eval_scene_config(image_size, appearance=appearance)
     scenes = []
-    it: Iterable[int] = range(n) if progress is None else progress(range(n), n, f"rendering {n} held-out drives")
+    it: Iterable[int] = range(n) if progress is None else progress(range(n), n,
+                                                                   f"rendering {n} held-out drives ({appearance})")
     for i in it:
-        p = out / "scenes" / f"drive_{i:05d}"
+        p = scenes_dir(out, appearance) / f"drive_{i:05d}"
         if not (p / "gt.json").is_file() or not (p / view).is_dir():
             write_hdd_scene(p, EVAL_SEED, i, replace(cfg, stages=(STAGES[i % len(STAGES)],)), views=(view,))
         scenes.append(p)
@@ -105,11 +114,28 @@ def render_eval(out: Path, n: int, view: str, image_size: tuple[int, int] = EVAL
 def run(out: str | Path, model: str | Path | None = None, variant: str | None = None, drives: int = DRIVES,
         quick: bool = False, image_size: tuple[int, int] = EVAL_IMAGE_SIZE,
         progress: Callable[[Iterable[Any], int, str], Iterable[Any]] | None = None,
-        segmenter: Any = None, conf: float | None = AP_CONF) -> dict[str, Any]:
+        segmenter: Any = None, conf: float | None = AP_CONF, appearance: str = "classic") -> dict[str, Any]:
     """Render, segment and score; returns the summary (also the caller's summary.json). APs on COCO's 0-100.
     ``segmenter`` (anything with ``segment(frame) -> Instances`` in the 12 model classes) replaces the model's
     MaskNetSegmenter: other backends, or an oracle in the tests. ``conf``: lowest score kept (default ``AP_CONF``,
-    all detections as COCO scores them; None keeps the model's own threshold, as `analyze` runs it)."""
+    all detections as COCO scores them; None keeps the model's own threshold, as `analyze` runs it).
+    ``appearance`` (``bench.hdd_appearance.BENCH_APPEARANCES``): with ``both`` the summary is the classic one plus
+    ``by_appearance`` (both rows), ``mask_ap_in_distribution``, ``mask_ap_shifted`` and ``appearance_gap``."""
+    if check_appearance(appearance) != "both":
+        return _run_one(out, model, variant, drives, quick, image_size, progress, segmenter, conf, appearance)
+    rows = {a: _run_one(out, model, variant, drives, quick, image_size, progress, segmenter, conf, a)
+            for a in ("classic", "shifted")}
+    table = {a: {"images": r["drives"], **{k: r[k] for k in ("mask_ap", "ap50", "ap75", "ap_s", "ap_m", "ap_l")},
+                 "subsets": r["subsets"], "per_class": r["per_class"], "ms_per_image_median": r["ms_per_image_median"]}
+             for a, r in rows.items()}
+    return {**rows["classic"], "appearance": "both", "by_appearance": table,
+            "mask_ap_in_distribution": rows["classic"]["mask_ap"], "mask_ap_shifted": rows["shifted"]["mask_ap"],
+            "appearance_gap": appearance_gap({a: r["mask_ap"] for a, r in rows.items()})}
+
+
+def _run_one(out: str | Path, model: str | Path | None, variant: str | None, drives: int, quick: bool,
+             image_size: tuple[int, int], progress: Callable[[Iterable[Any], int, str], Iterable[Any]] | None,
+             segmenter: Any, conf: float | None, appearance: str) -> dict[str, Any]:
     from cellsight.core.classes import HDD_PARTS
     from cellsight.core.frame import load_frame
     from cellsight.io.labelled import load_sample
@@ -123,7 +149,7 @@ def run(out: str | Path, model: str | Path | None = None, variant: str | None = 
         raise UsageError(f"--drives must be at least 1, got {drives}")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    scenes = render_eval(out, n, view, image_size, progress)
+    scenes = render_eval(out, n, view, image_size, progress, appearance)
     seg = MaskNetSegmenter(folder, conf=conf) if segmenter is None else segmenter
     names = HDD_PARTS.names
     preds, gts, meta, ms = [], [], [], []
@@ -163,11 +189,13 @@ def run(out: str | Path, model: str | Path | None = None, variant: str | None = 
                  for c, (k, v) in enumerate(overall["per_class"].items())}
     curves = [pr_curve(preds, gts, 0.5, c, names[c]) for c in range(len(names))
               if any((g[1] == c).any() for g in gts)]
-    plots = [str(draw_pr_curves(out / "pr_curves.png", curves, f"Parts ({variant}), mask IoU 0.5, held-out"))
+    png = out / ("pr_curves.png" if appearance == "classic" else f"pr_curves_{appearance}.png")
+    plots = [str(draw_pr_curves(png, curves, f"Parts ({variant}), mask IoU 0.5, held-out, {appearance}"))
              ] if curves else []
     in_size = list(seg.config.input_size) if hasattr(seg, "config") else None
     used_conf = seg.decode_config.conf if hasattr(seg, "decode_config") else None
-    return {"benchmark": "disassembly-parts", "variant": variant, "view": view, "model": str(folder),
+    return {"benchmark": "disassembly-parts", "appearance": appearance, "variant": variant, "view": view,
+            "model": str(folder),
             "drives": n, "quick": quick, "seed": EVAL_SEED, "brands": list(HELDOUT_BRANDS),
             "damaged_p": EVAL_DAMAGED_P, "misplaced_p": EVAL_MISPLACED_P, "heldout_damage": HELDOUT_DAMAGE,
             "image_size": list(image_size), "model_input_size": in_size, "conf": used_conf,

@@ -7,6 +7,10 @@ detector: all candidates (Hough + blobs + heatmap peaks, radius hypotheses) + th
 AP@0.5 is COCO's (pycocotools, box IoU of the head's bounding square); precision / recall at the detector's score
 threshold with one-to-one matching at IoU 0.5. GT: screws with at least 30 % of the head visible. Drives come from
 ``EVAL_SEED``, never used in training or validation.
+
+``appearance`` (issue #22 item 5): ``classic`` (the look the shipped models were trained on: the in-distribution
+row), ``shifted`` (the same drives in the held-out look of ``sim/scenes/hdd_appearance.py``) or ``both`` (the two
+rows and the gap: the relative drop of AP@0.5).
 """
 
 from __future__ import annotations
@@ -21,6 +25,7 @@ from typing import Any
 import cv2
 import numpy as np
 
+from cellsight.bench.hdd_appearance import appearance_gap, check_appearance, scenes_dir
 from cellsight.cells.disassembly.screw_centers import decode, get_center_model
 from cellsight.cells.disassembly.screws import (
     MODEL_DIR,
@@ -49,19 +54,41 @@ def heatmap_detections(rgb: np.ndarray, K: Any, z_m: float | None, config: Screw
     return Screws.from_circles(c[:, :2], c[:, 2], c[:, 3])
 
 
-def run(out: Path, n: int = 30, quick: bool = False,
-        progress: Callable[[Iterable[Any], int, str], Iterable[Any]] | None = None) -> dict[str, Any]:
+def render_drives(out: Path, n: int, appearance: str = "classic",
+                  progress: Callable[[Iterable[Any], int, str], Iterable[Any]] | None = None) -> list[Path]:
+    """Held-out drives ``scenes_dir(out, appearance)/scene_NNNNN`` (top camera; kept for a rerun)."""
     from cellsight.sim.scenes.hdd import HddConfig, write_hdd_scene
 
-    n = min(n, 8) if quick else n
     scenes = []
-    it: Iterable[int] = range(n) if progress is None else progress(range(n), n, "rendering drives")
+    it: Iterable[int] = range(n) if progress is None else progress(range(n), n, f"rendering drives ({appearance})")
     for i in it:
-        p = out / "scenes" / f"scene_{i:05d}"
+        p = scenes_dir(out, appearance) / f"scene_{i:05d}"
         if not (p / "gt.json").is_file():
-            write_hdd_scene(p, EVAL_SEED, i, HddConfig(stages=(SCREW_STAGES[i % len(SCREW_STAGES)],)), views=("top",))
+            cfg = HddConfig(stages=(SCREW_STAGES[i % len(SCREW_STAGES)],), appearance=appearance)
+            write_hdd_scene(p, EVAL_SEED, i, cfg, views=("top",))
         scenes.append(p)
-    data = [load_top(p) for p in scenes]
+    return scenes
+
+
+def run(out: Path, n: int = 30, quick: bool = False,
+        progress: Callable[[Iterable[Any], int, str], Iterable[Any]] | None = None,
+        appearance: str = "classic") -> dict[str, Any]:
+    """Render, detect and score (``appearance``: classic | shifted | both; with both the summary is the classic
+    one plus ``by_appearance``, ``ap50_in_distribution``, ``ap50_shifted`` and ``appearance_gap``)."""
+    if check_appearance(appearance) != "both":
+        return _run_one(out, n, quick, progress, appearance)
+    rows = {a: _run_one(out, n, quick, progress, a) for a in ("classic", "shifted")}
+    table = {a: {k: r[k] for k in ("drives", "gt_screws", "ap50", "precision", "recall", "variants")}
+             for a, r in rows.items()}
+    return {**rows["classic"], "appearance": "both", "by_appearance": table,
+            "ap50_in_distribution": rows["classic"]["ap50"], "ap50_shifted": rows["shifted"]["ap50"],
+            "appearance_gap": appearance_gap({a: r["ap50"] for a, r in rows.items()})}
+
+
+def _run_one(out: Path, n: int, quick: bool, progress: Callable[[Iterable[Any], int, str], Iterable[Any]] | None,
+             appearance: str) -> dict[str, Any]:
+    n = min(n, 8) if quick else n
+    data = [load_top(p) for p in render_drives(out, n, appearance, progress)]
     gts = [g for _, _, g in data]
     cfg = ScrewConfig()
     has_centers = get_center_model(cfg.model_dir) is not None
@@ -99,7 +126,8 @@ def run(out: Path, n: int = 30, quick: bool = False,
         detect_screws(big, K, z_m=work_distance_m(f), config=cfg)
         runs.append((time.perf_counter() - t0) * 1000)
     full = table[FULL]
-    return {"benchmark": "disassembly-screws", "drives": n, "seed": EVAL_SEED, "gt_screws": int(sum(map(len, gts))),
+    return {"benchmark": "disassembly-screws", "appearance": appearance, "drives": n, "seed": EVAL_SEED,
+            "gt_screws": int(sum(map(len, gts))),
             "ap50": full["ap50"], "precision": full["precision"], "recall": full["recall"],
             "ms_1200x900_median": round(float(np.median(runs)), 1),
             "machine": {"cpu": platform.processor() or platform.machine(), "python": platform.python_version()},

@@ -250,6 +250,9 @@ def register_sim(sim_app: typer.Typer) -> None:
         sensor: str = typer.Option("d405", "--sensor", help="Depth sensor of the 45-degree camera."),
         workers: int = typer.Option(1, "--workers", min=1),
         ray: str | None = typer.Option(None, "--ray", metavar="local|ADDRESS", help=RAY_HELP),
+        appearance: str = typer.Option("classic", "--appearance", help="classic (the shipped models' look) | "
+                                       "randomised (domain randomisation, the training default) | shifted "
+                                       "(held-out looks); the ground truth is the same in all three."),
     ) -> None:
         """Simulated hard drives (12 part classes, 7 brands, 6 stages) with gap/part/screw ground truth."""
         from cellsight.sim.scenes.hdd import HddConfig
@@ -258,7 +261,7 @@ def register_sim(sim_app: typer.Typer) -> None:
         get_sensor(sensor)
         kw = {k: v for k, v in (("stages", _split(stages)), ("brands", _split(brands)),
                                 ("table_states", _split(table))) if v is not None}
-        cfg = HddConfig(sensor=sensor, **kw)
+        cfg = HddConfig(sensor=sensor, appearance=appearance, **kw)
         out.mkdir(parents=True, exist_ok=True)
         jobs = [(out / f"scene_{i:05d}", seed, i, cfg) for i in range(start, start + n)]
         run_jobs(_one_hdd, jobs, workers, "rendering drives", ray=ray, folders=True)
@@ -282,13 +285,19 @@ def _register_bench_parts(bench_app: typer.Typer) -> None:
         quick: bool = typer.Option(False, "--quick", help="12 drives instead of --drives."),
         conf: float = typer.Option(0.01, "--conf", min=0.0, max=1.0,
                                    help="Lowest score kept for AP (COCO practice: all detections)."),
+        appearance: str = typer.Option("classic", "--appearance", help="classic (in distribution) | shifted "
+                                       "(held-out look) | both (side by side, with the gap)."),
     ) -> None:
         """HDD paper Table 1: part mask AP / AP50 / AP75 / AP_s,m,l (0-100) on held-out brands and damage."""
         from cellsight.bench.disassembly_parts import run
+        from cellsight.bench.hdd_appearance import appearance_lines, check_appearance
 
-        s = run(out, model, variant, drives, quick, progress=progress, conf=conf)
+        check_appearance(appearance)
+        s = run(out, model, variant, drives, quick, progress=progress, conf=conf, appearance=appearance)
         write_json(s, out / "summary.json")
         _print_parts(s)
+        for line in appearance_lines(s, "mask_ap", "mask AP"):
+            say(line)
         say(f"summary in {out / 'summary.json'}")
 
 
@@ -317,18 +326,26 @@ def _register_bench_screws(bench_app: typer.Typer) -> None:
         out: Path = typer.Option(Path("bench_out/disassembly-screws"), "--out", help="Folder for summary.json."),
         quick: bool = typer.Option(False, "--quick", help="8 drives instead of --n."),
         n: int = typer.Option(30, "--n", min=1, help="Held-out simulated drives."),
+        appearance: str = typer.Option("classic", "--appearance", help="classic (in distribution) | shifted "
+                                       "(held-out look) | both (side by side, with the gap)."),
     ) -> None:
         """Screw detection AP@0.5: Hough only vs Hough + CNN ensemble vs all candidates + ensemble."""
         from cellsight.bench.disassembly_screws import run
+        from cellsight.bench.hdd_appearance import appearance_lines, check_appearance
 
-        s = run(out, n=n, quick=quick, progress=progress)
+        check_appearance(appearance)
+        s = run(out, n=n, quick=quick, progress=progress, appearance=appearance)
         write_json(s, out / "summary.json")
         say(f"{s['drives']} held-out drives, {s['gt_screws']} visible screws")
-        say(f"{'variant':40s} {'AP50':>6s} {'prec':>6s} {'recall':>6s} {'TP':>4s} {'FP':>4s} {'FN':>4s} {'ms':>6s}")
-        for name, e in s["variants"].items():
-            say(f"{name:40s} {e['ap50']:6.3f} {e['precision']:6.3f} {e['recall']:6.3f} {e['tp']:4d} {e['fp']:4d} "
-                f"{e['fn']:4d} {e['ms_median']:6.0f}")
+        for look, r in s.get("by_appearance", {s["appearance"]: s}).items():
+            say(f"{'variant (' + look + ')':40s} {'AP50':>6s} {'prec':>6s} {'recall':>6s} {'TP':>4s} {'FP':>4s} "
+                f"{'FN':>4s} {'ms':>6s}")
+            for name, e in r["variants"].items():
+                say(f"{name:40s} {e['ap50']:6.3f} {e['precision']:6.3f} {e['recall']:6.3f} {e['tp']:4d} "
+                    f"{e['fp']:4d} {e['fn']:4d} {e['ms_median']:6.0f}")
         say(f"full detector at 1200x900: {s['ms_1200x900_median']:.0f} ms (median of 5); paper: detector AP 0.80")
+        for line in appearance_lines(s, "ap50", "AP@0.5"):
+            say(line)
         say(f"summary in {out / 'summary.json'}")
 
 

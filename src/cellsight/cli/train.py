@@ -85,6 +85,13 @@ def occupancy(
         f"exact match {m['val_exact_match']:.3f}; copy the folder's files to src/cellsight/models/{dest}/ to ship it")
 
 
+def _check_train_appearance(appearance: str) -> None:
+    """Training looks: the shifted one is held out for `bench disassembly-parts/-screws --appearance shifted`."""
+    if appearance not in ("randomised", "classic"):
+        raise UsageError(f"--appearance must be randomised or classic (shifted is held out for the benchmarks), "
+                         f"got {appearance!r}")
+
+
 @app.command("screws")
 def screws(
     out: Path = typer.Option(Path("models_out/screws"), "--out", help="Folder for the two ONNX models and the card."),
@@ -97,14 +104,17 @@ def screws(
     centers_from: Path | None = typer.Option(None, "--centers-from", help="Reuse the heatmap network of this "
                                              "model folder instead of training one."),
     seed: int = typer.Option(0, "--seed", min=0),
+    appearance: str = typer.Option("randomised", "--appearance", help="Look of the simulated drives: randomised "
+                                   "(domain randomisation) | classic (the shipped models' data)."),
 ) -> None:
     """Screw detector models on simulated drives: the centre-heatmap network, then the screw / artefact CNN
     ensemble on the candidates of every source (about 30 minutes on 2 cores, plus rendering on a fresh run)."""
     _need_torch()
     from cellsight.train.screws import train
 
+    _check_train_appearance(appearance)
     m = train(out, drives, val, epochs, seed=seed, centers=centers, center_epochs=center_epochs,
-              centers_from=centers_from, progress=progress, log=say, command=command_line())
+              centers_from=centers_from, progress=progress, log=say, command=command_line(), appearance=appearance)
     cm = m["val_confusion"]
     nets = "screw_centers.onnx, screw_cnn_a.onnx and screw_cnn_b.onnx" if centers else \
         "screw_cnn_a.onnx and screw_cnn_b.onnx"
@@ -176,12 +186,15 @@ def parts(
     seed: int = typer.Option(0, "--seed", min=0),
     backbone: str = typer.Option("cnn", "--backbone", help="cnn (a strided conv pyramid; the shipped model, fewer "
                                  "FLOPs per step on a CPU) | vit (MaskNet's ViT + URD branches)."),
+    appearance: str = typer.Option("randomised", "--appearance", help="Look of the simulated drives: randomised "
+                                   "(domain randomisation) | classic (the shipped models' data)."),
 ) -> None:
     """MaskNet for the 12 HDD part classes on simulated drives (5 training brands; 2 brands and bent lids held
     out for `bench disassembly-parts`); bounded by --epochs (about an hour on 2 cores for the rgb defaults)."""
     from cellsight.train.parts import check_variant
 
     check_variant(variant)
+    _check_train_appearance(appearance)
     out = out or Path(f"models_out/parts_{variant}")
     def wxh(text: str, name: str) -> tuple[int, int]:
         try:
@@ -199,7 +212,7 @@ def parts(
 
     m = train(out, variant, drives, epochs, batch=batch, input_size=in_size, time_limit_min=time_limit,
               resume=resume, seed=seed, workers=workers, render_size=rsize, backbone=backbone, progress=progress,
-              log=say, ray=ray, command=command_line())
+              log=say, ray=ray, command=command_line(), appearance=appearance)
     last = m["history"][-1]
     say(f"wrote {out}/masknet.onnx ({variant}, {m['params'] / 1e6:.2f} M parameters, {m['onnx_bytes'] / 1e6:.1f} MB; "
         f"rendering {m['parts']['render_s']:.0f} s + training {m['train_s'] / 60:.1f} min): validation F1 "

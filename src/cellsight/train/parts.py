@@ -34,6 +34,9 @@ HELDOUT_BRANDS = BRAND_NAMES[5:]
 HELDOUT_DAMAGE = "bent_lid"
 TRAIN_DAMAGED_P = 0.05  # the HDD paper: 5 % of its 500 annotated devices were damaged
 TRAIN_MISPLACED_P = 0.05
+#: The look of the training drives (``sim/scenes/hdd_appearance.py``): domain randomisation by default. The
+#: shipped models were trained on ``classic`` (``--appearance classic`` reproduces them).
+TRAIN_APPEARANCE = "randomised"
 #: variant -> (camera view the frames come from, MaskNet modalities)
 VARIANTS = {"rgb": ("top", "rgb"), "rgbxyz": ("rgbd", "rgbxyz")}
 DEFAULT_INPUT_SIZE = (512, 384)  # (W, H): the drives' 4:3 aspect, multiples of 32
@@ -64,19 +67,23 @@ def parts_config(variant: str, input_size: tuple[int, int] = DEFAULT_INPUT_SIZE,
                      input_size=(int(input_size[0]), int(input_size[1])))
 
 
-def training_scene_config(image_size: tuple[int, int] = DEFAULT_INPUT_SIZE, sensor: str = "d405") -> Any:
+def training_scene_config(image_size: tuple[int, int] = DEFAULT_INPUT_SIZE, sensor: str = "d405",
+                          appearance: str = TRAIN_APPEARANCE) -> Any:
     from cellsight.sim.scenes.hdd import HddConfig
 
     return HddConfig(brands=TRAIN_BRANDS, damaged_p=TRAIN_DAMAGED_P, misplaced_p=TRAIN_MISPLACED_P,
-                     image_size=image_size, sensor=sensor)
+                     image_size=image_size, sensor=sensor, appearance=appearance)
 
 
 def training_indices(n: int, seed: int = TRAIN_SEED, config: Any = None) -> list[int]:
     """The first ``n`` scene indices of ``seed`` whose drive is not in the held-out damage setting (a bent lid).
     Building a scene without rendering it costs ~15 ms, so the filter is cheap."""
+    from dataclasses import replace
+
     from cellsight.sim.scenes.hdd import make_hdd_scene
 
-    config = config or training_scene_config()
+    # The look never changes the drive: filter on the classic scene (no textures to draw, ~15 ms a scene).
+    config = replace(config or training_scene_config(), appearance="classic")
     out, i = [], 0
     while len(out) < n:
         if make_hdd_scene(seed, i, config).damaged != HELDOUT_DAMAGE:
@@ -94,7 +101,7 @@ def _render(job: tuple[Path, int, int, Any, str]) -> str:
 
 def simulate_drives(root: str | Path, n: int, variant: str, image_size: tuple[int, int] = DEFAULT_INPUT_SIZE,
                     seed: int = TRAIN_SEED, workers: int = 1, progress: Callable | None = None,
-                    ray: str | None = None) -> list[Path]:
+                    ray: str | None = None, appearance: str = TRAIN_APPEARANCE) -> list[Path]:
     """Render ``n`` training drives (only the variant's camera) as ``root/drive_NNNNN/{top|rgbd}/``; drives already
     there (gt.json written) are kept, so a second call or ``--resume`` reuses them. Returns the frame folders.
     The drives render in ``workers`` processes, or as Ray tasks with ``ray`` (local or a cluster address; the
@@ -104,7 +111,7 @@ def simulate_drives(root: str | Path, n: int, variant: str, image_size: tuple[in
 
     view, _ = check_variant(variant)
     root = Path(root)
-    cfg = training_scene_config(image_size)
+    cfg = training_scene_config(image_size, appearance=appearance)
     jobs = [(root / f"drive_{k:05d}", seed, i, cfg, view) for k, i in enumerate(training_indices(n, seed, cfg))
             if not (root / f"drive_{k:05d}" / "gt.json").is_file()]
     if jobs:
@@ -119,7 +126,7 @@ def train(out_dir: str | Path, variant: str = "rgb", drives: int = DEFAULT_DRIVE
           time_limit_min: float | None = DEFAULT_TIME_LIMIT_MIN, resume: bool = False, seed: int = 0,
           workers: int = 2, model_config: MaskNetConfig | None = None, render_size: tuple[int, int] | None = None,
           backbone: str | None = None, progress: Callable | None = None, log: Callable = print,
-          ray: str | None = None, command: str | None = None) -> dict[str, Any]:
+          ray: str | None = None, command: str | None = None, appearance: str = TRAIN_APPEARANCE) -> dict[str, Any]:
     """Simulate ``drives`` training drives under ``out_dir/data``, train MaskNet on them (validation: the last
     10 % of the drives) and write ``masknet.onnx``, ``masknet.json``, ``metrics.json`` (with a ``parts`` entry: the
     split) and a parts MODEL_CARD.md into ``out_dir``. ``model_config`` replaces the lite base (tests use a tiny
@@ -136,7 +143,7 @@ def train(out_dir: str | Path, variant: str = "rgb", drives: int = DEFAULT_DRIVE
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.time()
     rsize = tuple(render_size) if render_size else cfg.input_size
-    frames = simulate_drives(out / "data", drives, variant, rsize, TRAIN_SEED, workers, progress, ray)
+    frames = simulate_drives(out / "data", drives, variant, rsize, TRAIN_SEED, workers, progress, ray, appearance)
     t_render = time.time() - t0
     log(f"{len(frames)} {view} frames rendered or reused in {t_render:.0f} s "
         f"({t_render / max(drives, 1):.2f} s per drive)")
@@ -146,7 +153,8 @@ def train(out_dir: str | Path, variant: str = "rgb", drives: int = DEFAULT_DRIVE
     m["parts"] = {"variant": variant, "view": view, "drives": drives, "train_seed": TRAIN_SEED,
                   "brands": list(TRAIN_BRANDS), "heldout_brands": list(HELDOUT_BRANDS),
                   "heldout_damage": HELDOUT_DAMAGE, "damaged_p": TRAIN_DAMAGED_P, "misplaced_p": TRAIN_MISPLACED_P,
-                  "image_size": list(rsize), "render_s": round(t_render, 1), "workers": workers}
+                  "image_size": list(rsize), "render_s": round(t_render, 1), "workers": workers,
+                  "appearance": appearance}
     (out / "metrics.json").write_text(json.dumps(m, indent=1) + "\n")
     write_parts_card(out / "MODEL_CARD.md", m)
     return m

@@ -23,6 +23,9 @@ from cellsight.cells.disassembly.screws import CROP, CROP_SCALE, normalise_crops
 from cellsight.train.screw_data import labelled_candidates
 
 TRAIN_SEED, VAL_SEED = 310_000, 320_000
+#: The look of the training and validation drives (``sim/scenes/hdd_appearance.py``): domain randomisation by
+#: default. The shipped models were trained on ``classic`` (``--appearance classic`` reproduces them).
+TRAIN_APPEARANCE = "randomised"
 #: Stages with screws or screw-like artefacts, weighted toward the screw stages.
 TRAIN_STAGES = ("pcb", "lid_on", "lid_off", "lid_on", "lid_off", "pcb", "bay", "no_platters")
 
@@ -47,8 +50,10 @@ def build_model(kind: str) -> Any:
         nn.AdaptiveAvgPool2d(1), nn.Flatten(), nn.Dropout(0.4), nn.Linear(96, 1))
 
 
-def ensure_drives(n: int, seed: int, root: Path, progress: Callable | None = None) -> list[Path]:
-    """Drive i of ``seed`` (top camera) at ``root/scene_{i:05d}``, rendered unless it is there already."""
+def ensure_drives(n: int, seed: int, root: Path, progress: Callable | None = None,
+                  appearance: str = TRAIN_APPEARANCE) -> list[Path]:
+    """Drive i of ``seed`` (top camera) at ``root/scene_{i:05d}`` in ``appearance``, rendered unless it is there
+    already."""
     from cellsight.sim.scenes.hdd import HddConfig, write_hdd_scene
 
     out = []
@@ -56,7 +61,8 @@ def ensure_drives(n: int, seed: int, root: Path, progress: Callable | None = Non
     for i in it:
         p = root / f"scene_{i:05d}"
         if not (p / "gt.json").is_file():
-            write_hdd_scene(p, seed, i, HddConfig(stages=(TRAIN_STAGES[i % len(TRAIN_STAGES)],)), views=("top",))
+            cfg = HddConfig(stages=(TRAIN_STAGES[i % len(TRAIN_STAGES)],), appearance=appearance)
+            write_hdd_scene(p, seed, i, cfg, views=("top",))
         out.append(p)
     return out
 
@@ -359,7 +365,7 @@ def ensemble_weight(pa: np.ndarray, pb: np.ndarray, y: np.ndarray, grid: np.ndar
 def train(out_dir: str | Path, n_train: int = 240, n_val: int = 40, epochs: int = 24, batch: int = 128,
           lr: float = 3e-3, seed: int = 0, data_dir: str | Path | None = None, centers: bool = True,
           center_epochs: int = 30, centers_from: str | Path | None = None, progress: Callable | None = None,
-          log: Callable = print, command: str | None = None) -> dict[str, Any]:
+          log: Callable = print, command: str | None = None, appearance: str = TRAIN_APPEARANCE) -> dict[str, Any]:
     """Train the centre-heatmap network (``centers``; or reuse the one in ``centers_from``), then the classifier
     ensemble on the candidates of every source, then pick the heatmap's share of the final score on the validation
     drives."""
@@ -376,8 +382,8 @@ def train(out_dir: str | Path, n_train: int = 240, n_val: int = 40, epochs: int 
     out.mkdir(parents=True, exist_ok=True)
     data = Path(data_dir) if data_dir else out / "data"
     t0 = time.time()
-    train_scenes = ensure_drives(n_train, TRAIN_SEED, data / "train", progress)
-    val_scenes = ensure_drives(n_val, VAL_SEED, data / "val", progress)
+    train_scenes = ensure_drives(n_train, TRAIN_SEED, data / "train", progress, appearance)
+    val_scenes = ensure_drives(n_val, VAL_SEED, data / "val", progress, appearance)
     t_render = time.time() - t0
     center_metrics, center_model, t_centers = _centre_network(out, centers, centers_from, train_scenes, val_scenes,
                                                               center_epochs, seed, log)
@@ -410,7 +416,8 @@ def train(out_dir: str | Path, n_train: int = 240, n_val: int = 40, epochs: int 
         "params": {k: m["params"] for k, m in models.items()}, "onnx_bytes": {k: m["bytes"] for k, m in models.items()},
         "n_train_drives": n_train, "n_val_drives": n_val, "train_crops": int(len(Ytr)), "train_screws": int(len(pos)),
         "val_crops": int(len(Yva)), "epochs": epochs, "batch": batch, "lr": lr, "seed": seed,
-        "train_seed": TRAIN_SEED, "val_seed": VAL_SEED, "data_s": round(t_data, 1), "train_s": round(t_train, 1),
+        "train_seed": TRAIN_SEED, "val_seed": VAL_SEED, "appearance": appearance, "data_s": round(t_data, 1),
+        "train_s": round(t_train, 1),
         "history": history, "date": time.strftime("%Y-%m-%d"), "torch": torch.__version__,
     }
     (out / "metrics.json").write_text(json.dumps(metrics, indent=1) + "\n")

@@ -14,7 +14,7 @@ World frame: the table centre at rest, z up. Scene i of seed S is the same whate
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -29,6 +29,7 @@ from cellsight.core.transforms import look_at, make_transform
 from cellsight.sim import primitives as prim
 from cellsight.sim.render import RenderConfig
 from cellsight.sim.scene import Body, Light, Material, Scene, View
+from cellsight.sim.scenes import hdd_appearance as ha
 from cellsight.sim.scenes import hdd_parts as hp
 from cellsight.sim.scenes.hdd_parts import LENGTH_MM, LID_MM, STAGES, WIDTH_MM
 from cellsight.sim.scenes.tuberack import srgb_to_linear
@@ -37,12 +38,15 @@ GT_CELL_MM = 0.25
 GT_MIN_DEPTH_MM = 2.0
 GT_MIN_VOLUME_CM3 = 0.2
 TABLE_STATES = ("flat", "tilted")
-_SCENE, _VIEW, _SENSOR = 0, 1, 2
+_SCENE, _VIEW, _SENSOR, _LOOK = 0, 1, 2, 3
 
 
 @dataclass(frozen=True)
 class HddConfig:
-    """What scenes to draw. ``stages``/``brands``/``table_states`` are drawn uniformly from the given lists."""
+    """What scenes to draw. ``stages``/``brands``/``table_states`` are drawn uniformly from the given lists.
+    ``appearance`` (``hdd_appearance.APPEARANCES``): ``classic`` (the shipped models' training look),
+    ``randomised`` (domain randomisation: the training default of `train parts` / `train screws`) or ``shifted``
+    (held-out looks for the benchmarks); it changes pixels only, never the drive or its ground truth."""
 
     stages: tuple[str, ...] = STAGES
     brands: tuple[str, ...] = hp.BRAND_NAMES
@@ -56,6 +60,7 @@ class HddConfig:
     rgbd_distance_m: float = 0.34
     render: RenderConfig = field(default_factory=lambda: RenderConfig(
         exposure_jitter=0.1, wb_jitter=0.03, blur_sigma_px=0.5, read_noise=0.004, shot_noise=0.002))
+    appearance: str = "classic"
 
     def __post_init__(self) -> None:
         for name, vals, known in (("stage", self.stages, STAGES), ("brand", self.brands, hp.BRAND_NAMES),
@@ -63,6 +68,8 @@ class HddConfig:
             bad = [v for v in vals if v not in known]
             if bad or not vals:
                 raise UsageError(f"unknown {name}(s) {', '.join(bad) or '(none given)'}; known: {', '.join(known)}")
+        if self.appearance not in ha.APPEARANCES:
+            raise UsageError(f"unknown appearance {self.appearance!r}; known: {', '.join(ha.APPEARANCES)}")
 
 
 @dataclass
@@ -295,6 +302,7 @@ class HddScene:
     T_world_drive: np.ndarray
     scene: Scene
     intrinsics: CameraIntrinsics
+    look: ha.Look | None = None  # None: the classic look
 
     def views(self) -> list[View]:
         rng = _rng(self.seed, self.index, _VIEW)
@@ -410,7 +418,12 @@ def make_hdd_scene(seed: int, index: int, config: HddConfig | None = None) -> Hd
         scene.lights.append(Light("point", tuple(pos), intensity=float(rng.uniform(0.35, 0.55) * pos @ pos)))
     scene.ambient = tuple(float(v) for v in rng.uniform(0.18, 0.28) * (1 + rng.uniform(-0.05, 0.05, 3)))
     K = CameraIntrinsics.from_fov(*config.image_size, 50.0)
-    return HddScene(seed, index, config, brand, stage, table_state, damaged, parts, surface, T_world_drive, scene, K)
+    preset, look = ha.PRESETS[config.appearance], None
+    if preset is not None:  # drawn from its own stream: everything above is the same in every appearance
+        look = ha.draw_look(preset, _rng(seed, index, _LOOK))
+        ha.restyle(scene, parts, look, hp.layout(brand).platter_xy)
+    return HddScene(seed, index, config, brand, stage, table_state, damaged, parts, surface, T_world_drive, scene, K,
+                    look)
 
 
 def write_hdd_scene(out_dir: str | Path, seed: int, index: int, config: HddConfig | None = None,
@@ -431,14 +444,21 @@ def write_hdd_scene(out_dir: str | Path, seed: int, index: int, config: HddConfi
     renderer = Renderer(hs.scene)
     sensor = get_sensor(hs.config.sensor)
     gt = hs.ground_truth()
+    if hs.look is not None:
+        gt["appearance"] = hs.look.summary()
     gt["views"] = {}
+    rcfg = hs.config.render if hs.look is None else ha.render_config(hs.look, hs.config.render)
     for k, view in enumerate(hs.views()):
         if view.name not in views:
             continue
-        cap = capture(renderer, view, sensor, hs.config.render, _rng(seed, index, _SENSOR, k))
+        cap = capture(renderer, view, sensor, rcfg, _rng(seed, index, _SENSOR, k))
         meta = {"scene_index": index, "seed": seed, "stage": hs.stage, "brand": hs.brand.name}
+        f = cap.frame
+        if hs.look is not None:  # the look's camera response (colour cast, vignette, tone curve, JPEG)
+            meta["appearance"] = hs.look.name
+            f = replace(f, rgb=ha.camera_response(f.rgb, hs.look, rcfg.gamma))
+            cap = Capture(f, cap.render)
         if view.name == "top":  # a monocular camera: no depth in the frame, the exact depth kept as ground truth
-            f = cap.frame
             cap = Capture(RGBDFrame(f.intrinsics, f.rgb, None, f.T_world_camera, {**f.meta, "sensor": "mono"},
                                     f.depth_scale), cap.render)
         p = write_capture(cap, out / view.name, meta)
