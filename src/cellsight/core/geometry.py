@@ -109,9 +109,28 @@ def project_points(points: np.ndarray, K: CameraIntrinsics) -> tuple[np.ndarray,
     return uv, z
 
 
+#: From this many points on, affine maps run in OpenCV (``cv2.transform``, double precision, one pass, no BLAS
+#: threads): NumPy's (N, 3) @ (3, 3) goes through multi-threaded BLAS, 5-10x slower for N ~ 1e5 on a busy 2-core
+#: machine. Both agree to an ulp.
+_CV_AFFINE_MIN_POINTS = 4096
+
+
+def affine_points(points: np.ndarray, M: np.ndarray) -> np.ndarray:
+    """(N, 3) points -> (N, k) float64 ``points @ M[:, :3].T + M[:, 3]`` for a (k, 4) matrix, k in 1..4 (e.g. a
+    rigid transform's top rows, or stacked plane equations ``[n, d]`` giving signed distances)."""
+    P = np.asarray(points, dtype=np.float64)
+    M = np.asarray(M, dtype=np.float64)
+    if P.ndim != 2 or len(P) < _CV_AFFINE_MIN_POINTS:
+        return P @ M[:, :3].T + M[:, 3]
+    out = cv2.transform(np.ascontiguousarray(P).reshape(-1, 1, 3), M)
+    return out.reshape(len(P), len(M))
+
+
 def transform_points(T_a_b: np.ndarray, points_b: np.ndarray) -> np.ndarray:
     """Map (N, 3) points from frame b to frame a."""
     P = np.asarray(points_b, dtype=float)
+    if P.ndim == 2 and P.shape[1] == 3:
+        return affine_points(P, np.asarray(T_a_b, dtype=np.float64)[:3])
     return P @ T_a_b[:3, :3].T + T_a_b[:3, 3]
 
 
@@ -126,7 +145,32 @@ class Plane:
 
     def distance(self, points: np.ndarray) -> np.ndarray:
         """Signed distance (N,) of points to the plane, positive on the normal's side."""
-        return np.asarray(points, dtype=float) @ self.normal + self.d
+        P = np.asarray(points, dtype=float)
+        if P.ndim == 2 and P.shape[1] == 3:
+            return _plane_distance(P, self.normal, self.d)
+        return P @ self.normal + self.d
+
+
+def _plane_distance(P: np.ndarray, n: np.ndarray, d: float) -> np.ndarray:
+    """Signed distances (N,) of (N, 3) float64 points to the plane n . p + d = 0."""
+    return affine_points(P, np.append(n, d)[None])[:, 0]
+
+
+def _ransac_scores(sub: np.ndarray, nrm: np.ndarray, d_h: np.ndarray, threshold: float) -> np.ndarray:
+    """Inlier count of each hypothesis plane ``nrm[k] . p + d_h[k] = 0`` among the (M, 3) points ``sub``.
+
+    Element-wise on (64, M) blocks (bounded memory, rows contiguous): a (M, 3) @ (3, K) product goes through
+    multi-threaded BLAS, which on a busy 2-core machine costs more than the arithmetic."""
+    subT = np.ascontiguousarray(sub.T)
+    scores = np.zeros(len(nrm), np.int64)
+    for start in range(0, len(nrm), 64):
+        nc, dc = nrm[start:start + 64], d_h[start:start + 64]
+        dist = nc[:, 0:1] * subT[0]
+        dist += nc[:, 1:2] * subT[1]
+        dist += nc[:, 2:3] * subT[2]
+        dist += dc[:, None]
+        scores[start:start + 64] = np.count_nonzero(np.abs(dist, out=dist) <= threshold, axis=1)
+    return scores
 
 
 def fit_plane(
@@ -141,7 +185,9 @@ def fit_plane(
     for a given seed (Open3D's ``segment_plane`` is multi-threaded and is not, which our tests and benchmarks need).
     """
     P = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-    P = P[np.all(np.isfinite(P), axis=1)]
+    finite = np.isfinite(P).all(axis=1)
+    if not finite.all():
+        P = P[finite]
     if len(P) < 3:
         raise NoDataError(f"plane fit needs at least 3 finite points, got {len(P)}")
     rng = np.random.default_rng(seed)
@@ -154,23 +200,24 @@ def fit_plane(
         raise NoDataError("plane fit: all sampled points are collinear")
     nrm, tri = nrm[ok] / length[ok, None], tri[ok]
     d_h = -np.einsum("ij,ij->i", nrm, tri[:, 0])
-    scores = np.zeros(len(nrm), np.int64)
-    for start in range(0, len(nrm), 64):  # bounded memory: 64 hypotheses x subset at a time
-        dist = np.abs(sub @ nrm[start:start + 64].T + d_h[start:start + 64])
-        scores[start:start + 64] = (dist <= threshold).sum(axis=0)
-    best = int(np.argmax(scores))
+    best = int(np.argmax(_ransac_scores(sub, nrm, d_h, threshold)))
     n, d = nrm[best], float(d_h[best])
-    idx = np.flatnonzero(np.abs(P @ n + d) <= threshold)
+    dist = _plane_distance(P, n, d)
+    idx = np.flatnonzero(np.abs(dist) <= threshold)
     if refine and len(idx) >= 3:
         Q = P[idx]
         c = Q.mean(axis=0)
-        _, _, Vt = np.linalg.svd(Q - c, full_matrices=False)
-        n = Vt[2]
+        X = Q - c
+        # The normal is the scatter matrix's eigenvector of least eigenvalue (= the last right singular vector of
+        # X, without the (N, 3) U factor an SVD of X computes).
+        _, V = np.linalg.eigh(cv2.mulTransposed(X, True))  # X^T X without BLAS threads
+        n = V[:, 0]
         d = -float(n @ c)
-        idx = np.flatnonzero(np.abs(P @ n + d) <= threshold)
+        dist = _plane_distance(P, n, d)
+        idx = np.flatnonzero(np.abs(dist) <= threshold)
     if d < 0:  # origin on the positive side
-        n, d = -n, -d
-    rms = float(np.sqrt(np.mean((P[idx] @ n + d) ** 2))) if len(idx) else float("nan")
+        n, d, dist = -n, -d, -dist
+    rms = float(np.sqrt(np.mean(dist[idx] ** 2))) if len(idx) else float("nan")
     return Plane(n, d, idx, rms)
 
 

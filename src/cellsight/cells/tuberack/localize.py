@@ -21,7 +21,7 @@ import numpy as np
 from cellsight.core.camera import CameraIntrinsics
 from cellsight.core.errors import NoDataError
 from cellsight.core.frame import RGBDFrame
-from cellsight.core.geometry import Plane, fit_plane, project_points, transform_points
+from cellsight.core.geometry import Plane, affine_points, fit_plane, project_points, transform_points
 from cellsight.core.rack import RackModel
 from cellsight.core.transforms import make_transform
 
@@ -91,6 +91,24 @@ class PlateRaster:
 
 
 @dataclass(frozen=True)
+class FramePoints:
+    """A depth frame's camera-frame points, computed once and shared by the localisation and the occupancy stage:
+    ``xyz`` (H, W, 3) float32 (NaN = no depth), ``valid`` (H, W) bool, ``points`` (N, 3) float32 = ``xyz[valid]``
+    (row-major pixel order)."""
+
+    xyz: np.ndarray
+    valid: np.ndarray
+    points: np.ndarray
+
+
+def frame_points(frame: RGBDFrame) -> FramePoints:
+    """``FramePoints`` of a frame with depth (InputError without)."""
+    xyz = frame.xyz()
+    valid = np.isfinite(xyz[..., 2])
+    return FramePoints(xyz, valid, xyz[valid])
+
+
+@dataclass(frozen=True)
 class FootprintRect:
     """Minimum-area rectangle of the footprint in raster cells: centre (x = column, y = row), yaw of its long side
     from the raster's +x in degrees within +-90, and its (long, short) sides in cells."""
@@ -157,8 +175,10 @@ def plate_axes(plane: Plane) -> PlateAxes:
 
 def plate_coordinates(points: np.ndarray, axes: PlateAxes) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(N, 3) camera points -> in-plane coordinates a, b and height h above the plane (N,) each, float64."""
-    P = np.asarray(points).astype(np.float64) - axes.origin
-    return P @ axes.e1, P @ axes.e2, P @ axes.normal
+    E = np.stack([axes.e1, axes.e2, axes.normal])
+    abh = affine_points(points, np.hstack([E, -(E @ axes.origin)[:, None]]))  # (p - o) . e, one pass
+    a, b, h = np.ascontiguousarray(abh.T)
+    return a, b, h
 
 
 def rasterize_plate(a: np.ndarray, b: np.ndarray, h: np.ndarray, on_plate: np.ndarray, rack: RackModel,
@@ -267,12 +287,14 @@ def judge_pose(T: np.ndarray, rho: float, plate: Plane, in_view: float, rect: Fo
     return RackPose("ok", "", T, quality)
 
 
-def localize_rack(frame: RGBDFrame, rack: RackModel, config: LocalizeConfig = LocalizeConfig()) -> RackPose:
-    """Find the rack's top plate and its pose in ``frame`` (needs depth). Never raises for "no rack here"."""
+def localize_rack(frame: RGBDFrame, rack: RackModel, config: LocalizeConfig = LocalizeConfig(),
+                  points: FramePoints | None = None) -> RackPose:
+    """Find the rack's top plate and its pose in ``frame`` (needs depth). Never raises for "no rack here".
+    ``points``: the frame's ``frame_points`` when the caller has them already (the occupancy stage shares them)."""
     if frame.depth_m is None:
         return RackPose("no_rack", "frame has no depth; geometric localisation needs depth")
-    xyz = frame.xyz()
-    valid = np.isfinite(xyz[..., 2])
+    fp = points if points is not None else frame_points(frame)
+    xyz, valid = fp.xyz, fp.valid
     pts = xyz[:: config.stride, :: config.stride][valid[:: config.stride, :: config.stride]]
     if len(pts) < config.min_plate_points:
         return RackPose("no_rack", f"only {len(pts)} valid depth points")
@@ -283,7 +305,7 @@ def localize_rack(frame: RGBDFrame, rack: RackModel, config: LocalizeConfig = Lo
         return RackPose("no_rack", str(e))
     axes = plate_axes(plate)
     # Rasterise every valid point in plate coordinates: plate evidence = |h| small.
-    a, b, h = plate_coordinates(xyz[valid], axes)
+    a, b, h = plate_coordinates(fp.points, axes)
     on_plate = np.abs(h) < config.top_tolerance_m
     if on_plate.sum() < config.min_plate_points:
         return RackPose("no_rack", f"top plate too small ({int(on_plate.sum())} points)")

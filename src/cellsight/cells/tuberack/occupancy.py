@@ -20,7 +20,7 @@ import numpy as np
 from scipy.optimize import linear_sum_assignment
 from scipy.spatial import cKDTree
 
-from cellsight.cells.tuberack.localize import LocalizeConfig, RackPose, localize_rack
+from cellsight.cells.tuberack.localize import LocalizeConfig, RackPose, frame_points, localize_rack
 from cellsight.core.frame import RGBDFrame
 from cellsight.core.geometry import project_points, transform_points
 from cellsight.core.rack import RackModel
@@ -126,22 +126,23 @@ def occupancy_geometric(frame: RGBDFrame, rack: RackModel, config: OccupancyConf
                         pose: RackPose | None = None) -> OccupancyResult:
     """Localise the rack (unless ``pose`` is given) and decide every slot from depth."""
     t0 = time.perf_counter()
-    pose = pose or localize_rack(frame, rack, config.localize)
+    fp = frame_points(frame) if frame.depth_m is not None else None  # shared with the localisation
+    pose = pose or localize_rack(frame, rack, config.localize, fp)
     t1 = time.perf_counter()
     if not pose.ok:
         res = empty_result(rack, "no_rack", pose.message, pose)
         res.timing_ms = {"localize": 1000 * (t1 - t0), "occupancy": 0.0}
         return res
     T_cr = pose.T_camera_rack
-    xyz = frame.xyz()
-    valid = np.isfinite(xyz[..., 2])
-    P = transform_points(invert(T_cr), xyz[valid])  # rack frame, z up from the table
+    fp = fp or frame_points(frame)
+    P = transform_points(invert(T_cr), fp.points)  # rack frame, z up from the table
     top = rack.top_height_mm / 1000
     R_slot = rack.slot_diameter_mm / 2000
     sx, sy = rack.size_mm[0] / 2000, rack.size_mm[1] / 2000
-    inside = (np.abs(P[:, 0]) < sx) & (np.abs(P[:, 1]) < sy)
+    # Every point the evidence below counts lies over the rack's footprint: keep only those (less work, same sets)
+    P = P[(np.abs(P[:, 0]) < sx) & (np.abs(P[:, 1]) < sy)]
     above = above_plate(P, rack, config)
-    below = inside & (P[:, 2] < top - 0.006)
+    below = P[:, 2] < top - 0.006
     caps = cap_candidates(P, rack, config, above)
     slot_xy = rack.slot_xy(*np.meshgrid(np.arange(rack.rows), np.arange(rack.cols), indexing="ij")).reshape(-1, 2)
     n_slots = len(slot_xy)
@@ -159,7 +160,7 @@ def occupancy_geometric(frame: RGBDFrame, rack: RackModel, config: OccupancyConf
         return np.bincount(j[near], minlength=n_slots).astype(float)
 
     # Point density in mm^2: a pixel covers (z / f)^2 at its depth.
-    z_med = float(np.median(xyz[valid][:, 2]))
+    z_med = float(np.median(fp.points[:, 2]))
     px_mm2 = (1000 * z_med / frame.intrinsics.fx) ** 2
     # Tube evidence: surface above the plate within the well's circle that no assigned cap explains (a leaning
     # neighbour's cap can overhang this slot; its points lie within that cap's radius and just below its top).
@@ -175,15 +176,17 @@ def occupancy_geometric(frame: RGBDFrame, rack: RackModel, config: OccupancyConf
 
     occ = np.zeros(n_slots, bool)
     slots: list[SlotResult] = []
+    # Cap centres in the camera and the image, all at once (row k of each: the k-th assigned slot)
+    order = {j: k for k, j in enumerate(assigned)}
+    cap_rack = np.array([cap[:3] for cap in assigned.values()]).reshape(-1, 3)
+    cap_cam = transform_points(T_cr, cap_rack)
+    cap_uv, _ = project_points(cap_cam, frame.intrinsics)
     for j in range(n_slots):
         r, c = divmod(j, rack.cols)
         if j in assigned:
-            cx, cy, hz, area = assigned[j]
-            conf = 1.0 - 0.5 * math.exp(-area / 30.0)
-            p_rack = np.array([cx, cy, hz])
-            p_cam = transform_points(T_cr, p_rack[None])[0]
-            uv, _ = project_points(p_cam[None], frame.intrinsics)
-            slots.append(SlotResult(r, c, True, conf, p_rack, p_cam, uv[0]))
+            k = order[j]
+            conf = 1.0 - 0.5 * math.exp(-assigned[j][3] / 30.0)
+            slots.append(SlotResult(r, c, True, conf, cap_rack[k], cap_cam[k], cap_uv[k]))
             occ[j] = True
         elif tube_ev[j] >= config.well_evidence_mm2 and floor_ev[j] < config.empty_well_mm2:
             slots.append(SlotResult(r, c, True, 0.6))
@@ -212,27 +215,30 @@ def _split_plateaus(plateau: np.ndarray, hmap: np.ndarray, config: OccupancyConf
     peaks = (dist >= cv2.dilate(dist, cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * rk + 1, 2 * rk + 1))))
     peaks &= dist >= config.split_min_radius_mm / g
     ys, xs = np.nonzero(plateau)
-    labels = lab[ys, xs]
+    # Pixels grouped by component, each group in row-major order (a stable sort): one pass, not one per component.
+    by_lab = np.argsort(lab[ys, xs], kind="stable")
+    ys, xs = ys[by_lab], xs[by_lab]
+    starts = np.searchsorted(lab[ys, xs], np.arange(1, n + 1))
+    # A component with less measured area than one cap yields no cap however it splits: skip it
+    n_real = np.bincount(lab[ys, xs][hmap[ys, xs] > 0], minlength=n)
     py, px = np.nonzero(peaks)
     plab = lab[py, px]
     out = []
-    for k in range(1, n):
-        in_k = labels == k
-        cy, cx = ys[in_k], xs[in_k]
+    for k in np.flatnonzero(n_real[1:] * cell_mm2 >= config.min_cap_area_mm2) + 1:
+        cy, cx = ys[starts[k - 1]:starts[k]], xs[starts[k - 1]:starts[k]]
         pk = np.flatnonzero(plab == k)
         if len(pk) <= 1:
             groups = [np.ones(len(cx), bool)]
         else:
             # Merge peak pixels of one flat maximum, then give each plateau pixel to its nearest peak.
-            centres = np.stack([px[pk], py[pk]], 1).astype(float)
-            keep: list[np.ndarray] = []
-            for c in centres:
-                if all(np.hypot(*(c - q)) > 2 * rk for q in keep):
+            keep: list[tuple[int, int]] = []  # integer cells: compare squared distances exactly
+            for c in zip(px[pk].tolist(), py[pk].tolist()):
+                if all((c[0] - q[0]) ** 2 + (c[1] - q[1]) ** 2 > 4 * rk * rk for q in keep):
                     keep.append(c)
             if len(keep) == 1:
                 groups = [np.ones(len(cx), bool)]
             else:
-                _, nearest = cKDTree(np.array(keep)).query(np.stack([cx, cy], 1))
+                _, nearest = cKDTree(np.array(keep, float)).query(np.stack([cx, cy], 1))
                 groups = [nearest == i for i in range(len(keep))]
         for gsel in groups:
             h = hmap[cy[gsel], cx[gsel]]
@@ -240,8 +246,16 @@ def _split_plateaus(plateau: np.ndarray, hmap: np.ndarray, config: OccupancyConf
             area = real.sum() * cell_mm2
             if area < config.min_cap_area_mm2:
                 continue
-            out.append((float(cx[gsel][real].mean()), float(cy[gsel][real].mean()), float(np.median(h[real])), area))
+            out.append((float(cx[gsel][real].mean()), float(cy[gsel][real].mean()), _median(h[real]), area))
     return out
+
+
+def _median(values: np.ndarray) -> float:
+    """``np.median`` of a small NaN-free 1-D array, bit for bit (the mean of the two middle values when even),
+    without its per-call overhead (it is called once per cap)."""
+    s = np.sort(values)
+    m = len(s) // 2
+    return float(s[m] if len(s) % 2 else np.mean(s[m - 1:m + 1]))
 
 
 def above_plate(P: np.ndarray, rack: RackModel, config: OccupancyConfig) -> np.ndarray:
@@ -265,10 +279,10 @@ def cap_candidates(P: np.ndarray, rack: RackModel, config: OccupancyConfig, abov
     Q = P[above]
     ix = np.clip(((Q[:, 0] + sx) / res_m).astype(np.int64), 0, W - 1)
     iy = np.clip(((Q[:, 1] + sy) / res_m).astype(np.int64), 0, H - 1)
-    # Orthographic height map (last write of the z-sorted points = the maximum per cell).
-    hmap = np.zeros((H, W), np.float32)
-    order = np.argsort(Q[:, 2])
-    hmap.ravel()[(iy * W + ix)[order]] = Q[order, 2]
+    # Orthographic height map: the maximum per cell (every height here is > 0, the empty cells' value)
+    hmap = np.zeros(H * W, np.float64)
+    np.maximum.at(hmap, iy * W + ix, Q[:, 2])
+    hmap = hmap.reshape(H, W).astype(np.float32)
     rpx = max(1, round(config.plateau_radius_mm / config.grid_mm))
     disk = cv2.getStructuringElement(cv2.MORPH_ELLIPSE, (2 * rpx + 1, 2 * rpx + 1))
     hmax = cv2.dilate(hmap, disk)
@@ -288,10 +302,17 @@ def _drop_lower_parts(caps: list[tuple[float, float, float, float]], config: Occ
     """Drop plateaus that are part of a higher cap: within ``same_cap_mm`` of it and less than ``same_cap_drop_m``
     below (the ring of a raised-centre cap, seen beside its knob). Two caps' centres are at least a cap diameter
     apart, so real neighbours are never dropped."""
+    if not caps:
+        return []
+    C = np.array(caps)
+    near = config.same_cap_mm / 1000
+    # Pairs that can be a part and its cap, by a slightly loose bound; the exact test below decides.
+    dh = C[None, :, 2] - C[:, None, 2]
+    loose = (np.abs(C[None, :, :2] - C[:, None, :2]).max(axis=2) < near * 1.001) & (dh > 0)
     keep = []
-    for x, y, h, a in caps:
-        part = any(math.hypot(x - ox, y - oy) < config.same_cap_mm / 1000 and 0 < oh - h < config.same_cap_drop_m
-                   for ox, oy, oh, _ in caps)
+    for i, (x, y, h, a) in enumerate(caps):
+        part = any(math.hypot(x - caps[j][0], y - caps[j][1]) < near and 0 < caps[j][2] - h < config.same_cap_drop_m
+                   for j in np.flatnonzero(loose[i]))
         if not part:
             keep.append((x, y, h, a))
     return keep
@@ -311,7 +332,9 @@ def assign_caps(caps: list[tuple[float, float, float, float]], rack: RackModel, 
     C = np.array(caps)
     d = np.linalg.norm(C[:, None, :2] - all_xy[idx][None], axis=2)
     floor = rack.base_height_mm / 1000
-    reach = np.array([max_cap_offset_m(rack, h - floor, config.min_tube_diameter_mm) for h in C[:, 2]])
+    # max_cap_offset_m for every cap at once (the lean angle is a bisection: solve it once)
+    tan_t = math.tan(math.radians(rack.max_tilt_deg(config.min_tube_diameter_mm)))
+    reach = (rack.slot_diameter_mm - config.min_tube_diameter_mm) / 2000 + np.maximum(C[:, 2] - floor, 0.0) * tan_t
     feasible = d <= reach[:, None] + config.assign_margin_mm / 1000
     cost = d if extra_cost_m is None else d + np.asarray(extra_cost_m, float)[None]
     ri, ci = linear_sum_assignment(np.where(feasible, cost, 1e3))
