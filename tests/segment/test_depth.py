@@ -75,3 +75,25 @@ def test_registry():
     assert "depth" in SEGMENTERS and isinstance(get_segmenter("depth"), DepthSegmenter)
     with pytest.raises(UsageError, match="unknown segmenter"):
         get_segmenter("nope")
+
+
+@pytest.mark.parametrize("name", ["camshaft_any", "camshaft_short", "camshaft_medium", "camshaft_long"])
+def test_thresholds_from_the_shipped_products_are_todays(name):
+    from cellsight.cells.depalletize.pipeline import PlanConfig, segmenter_for
+    from cellsight.cells.depalletize.product import load_product
+    from cellsight.segment.depth import DepthSegmenterConfig
+
+    p = load_product(name)
+    assert DepthSegmenterConfig.for_shaft(p.diameter_mm, p.length_mm, p.head_diameter_mm) == DepthSegmenterConfig()
+    assert segmenter_for(PlanConfig(product=p)).config == DepthSegmenterConfig()
+    assert segmenter_for(PlanConfig()).config == DepthSegmenterConfig()
+
+
+def test_thresholds_follow_the_product_size():
+    from cellsight.segment.depth import DepthSegmenterConfig
+
+    thin = DepthSegmenterConfig.for_shaft((36.0, 39.0), (400.0, 400.0), 74.0)
+    thick = DepthSegmenterConfig.for_shaft((50.0, 52.0), (880.0, 880.0), 72.0)
+    assert thin.band_mm < DepthSegmenterConfig().band_mm < thick.band_mm
+    assert thin.min_length_m < 0.12 and thin.min_relief_mm < 3.0 < thick.min_relief_mm
+    assert 15.0 <= thin.step_mm <= 20.0 and thick.max_width_m >= 0.101

@@ -23,7 +23,11 @@ from cellsight.segment.metrics import f1_score, match_label_image
 EVAL_SEED = 990_000
 PAPER = {"success_rate": "0.96-0.98", "grasp_err_mm": {"mean": 5.61, "max": 9.85}, "masknet_f1": 0.975}
 TARGETS = {"success_rate": 0.995, "grasp_err_mm": {"mean": 2.0, "max": 5.0}, "segmenter_f1": 0.95,
-           "plan_ms": 200.0}
+           "plan_ms": 200.0, "first5_uncovered": 0.98}
+#: ``variation`` values of the benchmark's rows (``both``: default and shifted side by side).
+VARIATION_ROWS = {"default": ("default",), "shifted": ("shifted",), "randomised": ("randomised",),
+                  "both": ("default", "shifted")}
+_COUNTS = ("tp", "fp", "fn", "ignored", "first_pick_ok", "frames", "first5_uncovered", "first5")
 
 
 def evaluate_frames(ps: Any, plan_config: Any) -> dict[str, Any]:
@@ -33,10 +37,9 @@ def evaluate_frames(ps: Any, plan_config: Any) -> dict[str, Any]:
     from cellsight.sim.capture import capture
     from cellsight.sim.render import Renderer
     from cellsight.sim.scenes.pallet import sensor_rng
-    from cellsight.sim.sensors import get_sensor
 
-    renderer, sensor = Renderer(ps.build_scene()), get_sensor(ps.config.sensor)
-    out = {"tp": 0, "fp": 0, "fn": 0, "ignored": 0, "first_pick_ok": 0, "frames": 0, "plan_ms": []}
+    renderer, sensor = Renderer(ps.build_scene()), ps.sensor()
+    out: dict[str, Any] = {k: 0 for k in _COUNTS} | {"plan_ms": []}
     for st in range(len(ps.config.stations_y_m)):
         view = ps.view(st)
         cap = capture(renderer, view, sensor, ps.config.render, sensor_rng(ps, 900_000 + st))
@@ -59,26 +62,39 @@ def evaluate_frames(ps: Any, plan_config: Any) -> dict[str, Any]:
             vals, cnt = np.unique(cap.instance_ids[m], return_counts=True)
             pid = int(vals[np.argmax(cnt)])
             out["first_pick_ok"] += int(pid in ps.parts and not ps.covered(pid) and ps.parts[pid].layer == top)
+        for iid in plan.pick_order[:5]:  # the first five offered: truly uncovered (a magnet drags nothing)?
+            pid = _true_part(cap.instance_ids, plan.instances.masks[plan.index(iid)])
+            out["first5"] += 1
+            out["first5_uncovered"] += int(pid in ps.parts and not ps.covered(pid))
     return out
+
+
+def _true_part(instance_ids: np.ndarray, mask: np.ndarray) -> int:
+    vals, cnt = np.unique(instance_ids[mask], return_counts=True)
+    return int(vals[np.argmax(cnt)]) if len(vals) else 0
 
 
 def _one_pallet(job: tuple) -> tuple[str, dict[str, Any], Any]:
     """One pallet of the protocol (a job for ``map_jobs``): its frames scored, then the loop run on it."""
     from cellsight.cells.depalletize.grasp import GraspConfig
     from cellsight.cells.depalletize.pipeline import PlanConfig
-    from cellsight.hw.sim_pallet import LoopConfig, run_pallet
+    from cellsight.hw.sim_pallet import LoopConfig, product_for, run_pallet
     from cellsight.sim.scenes.pallet import PalletConfig, make_pallet_scene
 
-    lc, i, k, seed, layers, image_scale, mode = job
-    ps = make_pallet_scene(seed, 1000 * k + i, PalletConfig(length_class=lc, image_scale=image_scale))
-    ev = evaluate_frames(ps, PlanConfig(grasp=GraspConfig(part_length_m=ps.spec.length_m, radius_m=ps.spec.radius_m)))
+    lc, i, k, seed, layers, image_scale, mode, variation = job
+    ps = make_pallet_scene(seed, 1000 * k + i, PalletConfig(length_class=lc, image_scale=image_scale,
+                                                            variation=variation))
+    # Varied shafts are verified (and segmented) against their own product; default pallets as always (camshaft_any)
+    product = None if variation == "default" else product_for(ps)
+    ev = evaluate_frames(ps, PlanConfig(grasp=GraspConfig(part_length_m=ps.spec.length_m, radius_m=ps.spec.radius_m),
+                                        product=product))
     return lc, ev, run_pallet(ps, LoopConfig(layers_to_clear=layers, mode=mode), pallet=i)
 
 
 def run(pallets: int = 10, layers: int | None = 2, lengths: tuple[str, ...] = ("short", "medium", "long"),
         seed: int = EVAL_SEED, out_dir: str | Path | None = None, progress: Any = None,
-        image_scale: float = 1.0, mode: str = "realistic", ray: str | None = None, workers: int = 1
-        ) -> dict[str, Any]:
+        image_scale: float = 1.0, mode: str = "realistic", ray: str | None = None, workers: int = 1,
+        variation: str = "default") -> dict[str, Any]:
     """The protocol's summary; pallets run as jobs (``workers`` processes, or Ray tasks with ``ray``), the same
     summary either way but for timings."""
     from cellsight.bench.sim import cpu_name
@@ -88,11 +104,12 @@ def run(pallets: int = 10, layers: int | None = 2, lengths: tuple[str, ...] = ("
 
     t_start = time.perf_counter()
     out = Path(out_dir) if out_dir is not None else None
-    jobs = [(lc, i, k, seed, layers, image_scale, mode) for k, lc in enumerate(lengths) for i in range(pallets)]
+    jobs = [(lc, i, k, seed, layers, image_scale, mode, variation) for k, lc in enumerate(lengths)
+            for i in range(pallets)]
     results = map_jobs(_one_pallet, jobs, workers=workers, ray=ray, on_done=ticker(progress, len(jobs),
                                                                                      "depalletize"))
     runs: dict[str, list] = {lc: [] for lc in lengths}
-    seg = {"tp": 0, "fp": 0, "fn": 0, "ignored": 0, "first_pick_ok": 0, "frames": 0, "plan_ms": []}
+    seg: dict[str, Any] = {k: 0 for k in _COUNTS} | {"plan_ms": []}
     lines = []
     for lc, ev, run_ in results:
         for key, v in ev.items():
@@ -116,7 +133,9 @@ def run(pallets: int = 10, layers: int | None = 2, lengths: tuple[str, ...] = ("
                                                                 "grasp_err_mm", "double_picks", "missed")},
         "cycle_s": total.get("cycle_s"), "per_length": per,
         "segmentation": {**seg, "f1": round(f1_score(seg["tp"], seg["fp"], seg["fn"]), 4), "iou": 0.6,
-                         "min_visible_fraction": 0.5},
+                         "min_visible_fraction": 0.5,
+                         "first5_uncovered_rate": round(seg["first5_uncovered"] / max(seg["first5"], 1), 4)},
+        "variation": variation,
         "plan_ms": {"median": round(float(np.median(plan_ms)), 1), "p95": round(float(np.percentile(plan_ms, 95)), 1),
                     "frames": len(plan_ms), "loop_median": total["plan_ms_median"]},
         "paper": PAPER, "targets": TARGETS,
@@ -135,3 +154,34 @@ def run(pallets: int = 10, layers: int | None = 2, lengths: tuple[str, ...] = ("
         cv2.imwrite(str(out / "grasp_error.png"), residual_plot(np.array(errs, float), "grasp error (mm)"))
         (out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
     return summary
+
+
+def run_rows(variation: str = "both", out_dir: str | Path | None = None, **kw: Any) -> dict[str, Any]:
+    """``run`` once per row of ``variation`` (``VARIATION_ROWS``): one summary as ``run`` gives it, or, for
+    ``both``, ``{"rows": {name: summary}, "gap": shifted - default}`` with each row under ``out_dir/NAME``."""
+    from cellsight.core.errors import UsageError
+
+    if variation not in VARIATION_ROWS:
+        raise UsageError(f"--variation must be one of {', '.join(VARIATION_ROWS)}, got {variation!r}")
+    names = VARIATION_ROWS[variation]
+    if len(names) == 1:
+        return run(out_dir=out_dir, variation=names[0], **kw)
+    out = Path(out_dir) if out_dir is not None else None
+    rows = {n: run(out_dir=None if out is None else out / n, variation=n, **kw) for n in names}
+    both = {"benchmark": "depalletize", "variation": variation, "rows": rows, "gap": row_gap(rows[names[0]],
+                                                                                              rows[names[-1]])}
+    if out is not None:
+        (out / "summary.json").write_text(json.dumps(both, indent=1) + "\n")
+    return both
+
+
+def headline(s: dict[str, Any]) -> dict[str, float]:
+    """The figures a row of the default / shifted table shows."""
+    sg, e = s["segmentation"], s.get("grasp_err_mm") or {}
+    return {"segmenter_f1": sg["f1"], "first5_uncovered": sg["first5_uncovered_rate"],
+            "success_rate": s["success_rate"], "grasp_err_mean_mm": e.get("mean"), "grasp_err_max_mm": e.get("max")}
+
+
+def row_gap(a: dict[str, Any], b: dict[str, Any]) -> dict[str, float | None]:
+    ha, hb = headline(a), headline(b)
+    return {k: None if ha[k] is None or hb[k] is None else round(hb[k] - ha[k], 4) for k in ha}

@@ -33,12 +33,25 @@ TARGETS = {"f1": 0.975, "map": 0.75, "fps_640": 10.0}
 
 
 def eval_frames(root: Path, pallets: int, seed: int = EVAL_SEED, layers: tuple[int, int] = EVAL_LAYERS,
-                scale: float = 0.5, progress: Callable | None = None) -> list[Path]:
+                scale: float = 0.5, progress: Callable | None = None, variation: str = "default") -> list[Path]:
     from cellsight.io.labelled import find_frames
     from cellsight.train.masknet import simulate_pallets
 
-    simulate_pallets(root, pallets, seed, scale=scale, layers=layers, progress=progress)
+    simulate_pallets(root, pallets, seed, scale=scale, layers=layers, progress=progress, variation=variation)
     return find_frames(root)[: 2 * pallets]
+
+
+def depth_segmenter_for(frame_dir: Path) -> Any:
+    """The depth segmenter with the thresholds of the pallet's product (its gt.json: the line's diameter range, the
+    drawing's length and flange), as the planner derives them from product.yaml."""
+    from cellsight.segment.depth import DepthSegmenter, DepthSegmenterConfig
+
+    gt = json.loads((Path(frame_dir).parent / "gt.json").read_text())
+    cam, var = gt["camshaft"], gt.get("variation") or {}
+    d = var.get("diameter_range_m") or (cam["diameter_m"], cam["diameter_m"])
+    L = round(cam["length_m"] * 1000)
+    return DepthSegmenter(DepthSegmenterConfig.for_shaft((round(d[0] * 1000, 1), round(d[1] * 1000, 1)), (L, L),
+                                                         round(cam["head_radius_m"] * 2000, 1)))
 
 
 def ground_truth(frame_dir: Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -171,7 +184,9 @@ def network_fps(folder: Path | None, sizes: Sequence[tuple[int, int]] = ((640, 6
 
 def run(model: Path | None = None, pallets: int = 20, extra_models: Sequence[Path] = (), yolo: Path | None = None,
         out_dir: Path | None = None, data_dir: Path | None = None, progress: Callable | None = None,
-        with_depth: bool = True, fps: bool = True) -> dict[str, Any]:
+        with_depth: bool = True, fps: bool = True, variation: str = "default") -> dict[str, Any]:
+    """The table on held-out pallets of ``variation`` (``default``, or ``shifted``: rendered under ``DATA-shifted``
+    unless ``data_dir`` is given; the depth segmenter then takes each pallet's own product thresholds)."""
     from cellsight.bench.sim import cpu_name
     from cellsight.segment.depth import DepthSegmenter
     from cellsight.segment.masknet.infer import SHIPPED, MaskNetSegmenter
@@ -181,7 +196,9 @@ def run(model: Path | None = None, pallets: int = 20, extra_models: Sequence[Pat
     if out:
         out.mkdir(parents=True, exist_ok=True)
     data = Path(data_dir) if data_dir else (out / "pallets" if out else Path("bench_out/masknet/pallets"))
-    frames = eval_frames(data, pallets, progress=progress)
+    if variation != "default" and not data_dir:
+        data = data.with_name(f"{data.name}-{variation}")
+    frames = eval_frames(data, pallets, progress=progress, variation=variation)
     models: dict[str, Any] = {}
     curves_pr, curves_f1 = [], []
     folders = [("masknet", Path(model) if model else SHIPPED)]
@@ -198,7 +215,9 @@ def run(model: Path | None = None, pallets: int = 20, extra_models: Sequence[Pat
         curves_f1.append(f1c)
     if with_depth:
         dseg = DepthSegmenter()
-        s, pr, f1c = score_model("depth (classical)", lambda f, d: dseg.segment(f), frames, 0.0, progress)
+        def depth(f: Any, d: Path) -> Instances:
+            return (dseg if variation == "default" else depth_segmenter_for(d)).segment(f)
+        s, pr, f1c = score_model("depth (classical)", depth, frames, 0.0, progress)
         models["depth"] = s
         curves_pr.append(pr)
         curves_f1.append(f1c)
@@ -211,7 +230,7 @@ def run(model: Path | None = None, pallets: int = 20, extra_models: Sequence[Pat
         curves_pr.append(pr)
         curves_f1.append(f1c)
     summary: dict[str, Any] = {
-        "benchmark": "masknet", "frames": len(frames), "pallets": pallets, "seed": EVAL_SEED,
+        "benchmark": "masknet", "frames": len(frames), "pallets": pallets, "seed": EVAL_SEED, "variation": variation,
         "layers": list(EVAL_LAYERS), "image": "640x480", "min_visible_fraction": MIN_VISIBLE, "iou": 0.6,
         "models": models, "paper": PAPER, "targets": TARGETS, "machine": cpu_name(),
         "date": time.strftime("%Y-%m-%d"),
@@ -225,3 +244,31 @@ def run(model: Path | None = None, pallets: int = 20, extra_models: Sequence[Pat
         summary["f1_png"] = str(draw_f1_curves(out / "f1_confidence.png", curves_f1, "F1-confidence (IoU 0.6)"))
         (out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
     return summary
+
+
+def run_rows(variation: str = "both", out_dir: Path | None = None, data_dir: Path | None = None, **kw: Any
+             ) -> dict[str, Any]:
+    """``run`` per row of ``variation`` (default / shifted / randomised / both); ``both`` gives
+    ``{"rows": {name: summary}, "gap": shifted - default}`` (each row under ``out_dir/NAME``)."""
+    from cellsight.bench.depalletize import VARIATION_ROWS
+    from cellsight.core.errors import UsageError
+
+    if variation not in VARIATION_ROWS:
+        raise UsageError(f"--variation must be one of {', '.join(VARIATION_ROWS)}, got {variation!r}")
+    names = VARIATION_ROWS[variation]
+    if len(names) == 1:
+        return run(out_dir=out_dir, data_dir=data_dir, variation=names[0], **kw)
+    out = Path(out_dir) if out_dir else None
+    rows = {}
+    for n in names:
+        dd = None if data_dir is None else (Path(data_dir) if n == "default" else Path(f"{data_dir}-{n}"))
+        if dd is None and out is not None:
+            dd = out / ("pallets" if n == "default" else f"pallets-{n}")
+        rows[n] = run(out_dir=None if out is None else out / n, data_dir=dd, variation=n, **kw)
+    keys = ("f1", "map", "map50")
+    gap = {m: {k: round((rows[names[-1]]["models"][m][k] or 0) - (rows[names[0]]["models"][m][k] or 0), 4)
+               for k in keys} for m in rows[names[0]]["models"] if m in rows[names[-1]]["models"]}
+    both = {"benchmark": "masknet", "variation": variation, "rows": rows, "gap": gap}
+    if out is not None:
+        (out / "summary.json").write_text(json.dumps(both, indent=1) + "\n")
+    return both

@@ -171,6 +171,9 @@ def register_sim(sim_app: typer.Typer) -> None:
         layers: str = typer.Option("8:12", "--layers", help="Layers, N or MIN:MAX."),
         top: str = typer.Option("1:16", "--top", help="Shafts left on the top layer, N or MIN:MAX."),
         scale: float = typer.Option(1.0, "--scale", min=0.1, max=1.0, help="Image scale (1 = 1280x960)."),
+        variation: str = typer.Option("default", "--variation",
+                                      help="default | randomised (training) | shifted (held out): shaft geometry, "
+                                           "finish, layers, separators, deck, light, noise."),
         workers: int = typer.Option(1, "--workers", min=1, help="Parallel worker processes."),
         ray: str | None = typer.Option(None, "--ray", metavar="local|ADDRESS", help=RAY_HELP),
     ) -> None:
@@ -178,11 +181,14 @@ def register_sim(sim_app: typer.Typer) -> None:
         from cellsight.cli.common import run_jobs
         from cellsight.cli.sim import one_pallet, parse_range
         from cellsight.sim.scenes.pallet import PalletConfig
+        from cellsight.sim.scenes.pallet_variation import get_variation
 
         names = _lengths(length)
+        get_variation(variation)
         lay, tp = parse_range(layers, "layers", 0, 40), parse_range(top, "top", 0, 16)
         jobs = [(out / f"pallet_{i:05d}", seed, i, PalletConfig(length_class=names[i % len(names)], layers=lay,
-                                                                  top_remaining=tp, image_scale=scale))
+                                                                  top_remaining=tp, image_scale=scale,
+                                                                  variation=variation))
                 for i in range(n)]
         run_jobs(one_pallet, jobs, workers, "pallets", ray=ray, folders=True)
         say(f"wrote {n} pallet(s) to {out}")
@@ -206,31 +212,56 @@ def _register_depalletize_bench(bench_app: typer.Typer) -> None:
         mode: str = typer.Option("realistic", "--mode", help="realistic (default) | oracle (the simulator's truths)."),
         workers: int = typer.Option(1, "--workers", min=1, help="Pallets run in this many processes."),
         ray: str | None = ray_option(),
+        variation: str = typer.Option("default", "--variation", help="default | shifted (held-out pallets: other "
+                                      "shafts, layers, light, noise) | randomised | both (side by side, the gap)."),
     ) -> None:
         """Paper's grasp experiment: success rate, grasp error, segmentation F1, planning time."""
-        from cellsight.bench.depalletize import run as bench_run
+        from cellsight.bench.depalletize import VARIATION_ROWS, run_rows
         from cellsight.core.errors import UsageError
 
         if mode not in ("realistic", "oracle"):
             raise UsageError(f"--mode must be realistic or oracle, got {mode!r}")
-        s = bench_run(2 if quick else pallets, 1 if quick else (layers or None), seed=seed, out_dir=out,
-                      progress=progress, mode=mode, ray=ray, workers=workers)
-        say(f"mode {mode}" + (" (the simulator's truths: not comparable with a real cell)" if mode == "oracle" else
-                              f" (hand-eye error at the top layer {s['handeye_error_at_top_layer_mm']['mean']:.2f} "
-                              f"mm mean, {s['handeye_error_at_top_layer_mm']['max']:.2f} max)"))
-        say("length   picks  fail  success   grasp err mean / max / std (mm)   cycle s/part")
-        for lc, r in s["per_length"].items():
-            e, cy = r["grasp_err_mm"], r.get("cycle_s") or {}
-            say(f"{lc:7s} {r['picks']:6d} {r['failures']:5d}  {r['success_rate']:.4f}   {e['mean']:.2f} / "
-                f"{e['max']:.2f} / {e['std']:.2f}   {cy.get('per_part', float('nan')):.1f}")
-        e, sg = s["grasp_err_mm"], s["segmentation"]
-        say(f"all: success {s['success_rate']:.4f} (paper 0.96-0.98), grasp error mean {e['mean']:.2f} mm, max "
-            f"{e['max']:.2f} mm (paper 5.61 / 9.85); halted {s['halted']}, missed {s['missed']}, double picks "
-            f"{s['double_picks']}")
-        say(f"segmenter F1 {sg['f1']:.4f} at IoU 0.6 ({sg['tp']} TP, {sg['fp']} FP, {sg['fn']} FN, {sg['frames']} "
-            f"frames); first pick uncovered top-layer {sg['first_pick_ok']}/{sg['frames']}; plan median "
-            f"{s['plan_ms']['median']:.0f} ms (p95 {s['plan_ms']['p95']:.0f}) per 1280x960 frame; "
-            f"{s['wall_s']:.0f} s; summary in {out / 'summary.json'}")
+        if variation not in VARIATION_ROWS:
+            raise UsageError(f"--variation must be one of {', '.join(VARIATION_ROWS)}, got {variation!r}")
+        s = run_rows(variation, out_dir=out, pallets=2 if quick else pallets, layers=1 if quick else (layers or None),
+                     seed=seed, progress=progress, mode=mode, ray=ray, workers=workers)
+        for name, row in (s["rows"] if "rows" in s else {variation: s}).items():
+            say(f"== {name} pallets")
+            _say_depalletize(row, mode, out if "rows" not in s else out / name)
+        if "rows" in s:
+            _say_rows(s["rows"], s["gap"])
+
+
+def _say_rows(rows: dict, gap: dict) -> None:
+    """The headline figures of each row side by side, then the gap (last row - first)."""
+    from cellsight.bench.depalletize import headline
+
+    heads = {n: headline(r) for n, r in rows.items()}
+    say("metric               " + "".join(f"{n:>12s}" for n in heads) + "         gap")
+    for k in gap:
+        cells = "".join(f"{heads[n][k]:12.4f}" if heads[n][k] is not None else f"{'-':>12s}" for n in heads)
+        say(f"{k:20s} {cells}  {gap[k]:+10.4f}" if gap[k] is not None else f"{k:20s} {cells}           -")
+
+
+def _say_depalletize(s: dict, mode: str, out: Path) -> None:
+    """One row of `bench depalletize` as text (per length, all, segmentation, timing)."""
+    say(f"mode {mode}" + (" (the simulator's truths: not comparable with a real cell)" if mode == "oracle" else
+                          f" (hand-eye error at the top layer {s['handeye_error_at_top_layer_mm']['mean']:.2f} "
+                          f"mm mean, {s['handeye_error_at_top_layer_mm']['max']:.2f} max)"))
+    say("length   picks  fail  success   grasp err mean / max / std (mm)   cycle s/part")
+    for lc, r in s["per_length"].items():
+        e, cy = r["grasp_err_mm"], r.get("cycle_s") or {}
+        say(f"{lc:7s} {r['picks']:6d} {r['failures']:5d}  {r['success_rate']:.4f}   {e['mean']:.2f} / "
+            f"{e['max']:.2f} / {e['std']:.2f}   {cy.get('per_part', float('nan')):.1f}")
+    e, sg = s["grasp_err_mm"], s["segmentation"]
+    say(f"all: success {s['success_rate']:.4f} (paper 0.96-0.98), grasp error mean {e['mean']:.2f} mm, max "
+        f"{e['max']:.2f} mm (paper 5.61 / 9.85); halted {s['halted']}, missed {s['missed']}, double picks "
+        f"{s['double_picks']}")
+    say(f"segmenter F1 {sg['f1']:.4f} at IoU 0.6 ({sg['tp']} TP, {sg['fp']} FP, {sg['fn']} FN, {sg['frames']} "
+        f"frames); first pick uncovered top-layer {sg['first_pick_ok']}/{sg['frames']}; first five of pick_order "
+        f"uncovered {sg['first5_uncovered']}/{sg['first5']}; plan median "
+        f"{s['plan_ms']['median']:.0f} ms (p95 {s['plan_ms']['p95']:.0f}) per 1280x960 frame; "
+        f"{s['wall_s']:.0f} s; summary in {out / 'summary.json'}")
 
 
 def _register_masknet_bench(bench_app: typer.Typer) -> None:
@@ -243,20 +274,26 @@ def _register_masknet_bench(bench_app: typer.Typer) -> None:
         compare: list[Path] = typer.Option(None, "--compare", help="More MaskNet folders (e.g. ablations)."),
         yolo: Path | None = typer.Option(None, "--yolo", help="predictions.json of `bench yolo-baseline`."),
         data: Path | None = typer.Option(None, "--data", help="Where the held-out pallets are rendered/reused."),
+        variation: str = typer.Option("default", "--variation", help="default | shifted (held-out pallets of "
+                                      "other shafts, layers, light; under DATA-shifted) | randomised | both."),
     ) -> None:
         """Depalletizing paper's segmentation table: P / R / F1 at IoU 0.6, mask mAP, curves, FPS."""
-        from cellsight.bench.masknet import run as bench_run
+        from cellsight.bench.masknet import run_rows
 
-        s = bench_run(model, 4 if quick else pallets, compare or (), yolo, out, data, progress=progress,
-                      fps=not quick)
-        say("model                  P       R       F1      mAP50   mAP50:95   ms/frame")
-        for name, r in s["models"].items():
-            say(f"{name:20s} {r['precision']:.4f}  {r['recall']:.4f}  {r['f1']:.4f}  {r['map50'] or 0:.4f}  "
-                f"{r['map'] or 0:.4f}     {r['ms_per_frame_median']:.0f}")
-        for size, r in s.get("network_fps", {}).items():
-            say(f"network alone at {size}: {r['ms']:.0f} ms ({r['fps']:.1f} FPS, ONNX Runtime, this CPU)")
-        say(f"{s['frames']} frames of seed {s['seed']} ({s['layers'][0]}-{s['layers'][1]} layers); summary in "
-            f"{out / 'summary.json'}")
+        both = run_rows(variation, out_dir=out, data_dir=data, model=model, pallets=4 if quick else pallets,
+                        extra_models=compare or (), yolo=yolo, progress=progress, fps=not quick)
+        for name, s in (both["rows"] if "rows" in both else {variation: both}).items():
+            say(f"== {name} pallets")
+            say("model                  P       R       F1      mAP50   mAP50:95   ms/frame")
+            for m, r in s["models"].items():
+                say(f"{m:20s} {r['precision']:.4f}  {r['recall']:.4f}  {r['f1']:.4f}  {r['map50'] or 0:.4f}  "
+                    f"{r['map'] or 0:.4f}     {r['ms_per_frame_median']:.0f}")
+            for size, r in s.get("network_fps", {}).items():
+                say(f"network alone at {size}: {r['ms']:.0f} ms ({r['fps']:.1f} FPS, ONNX Runtime, this CPU)")
+            say(f"{s['frames']} frames of seed {s['seed']} ({s['layers'][0]}-{s['layers'][1]} layers)")
+        for m, g in both.get("gap", {}).items():
+            say(f"gap (shifted - default) {m}: F1 {g['f1']:+.4f}, mAP50:95 {g['map']:+.4f}, mAP50 {g['map50']:+.4f}")
+        say(f"summary in {out / 'summary.json'}")
 
 
 def _register_masknet_ablations_bench(bench_app: typer.Typer) -> None:

@@ -117,10 +117,13 @@ class _LoopState:
 
 def product_for(ps: PalletScene) -> ProductModel:
     """The product.yaml of a simulated pallet's product, as a line would write it: the drawing's length in whole
-    millimetres, the diameter range of the line (``PalletConfig.diameter_m``), not the simulated shaft's values."""
+    millimetres, the diameter range of the line (``PalletConfig.diameter_m``; a varied pallet's config holds its own
+    line's range), the flange and lobe count of the drawing, not the simulated shaft's exact values. Derived from
+    the scene's spec, so a shifted shaft is verified against its own product."""
     L = float(round(ps.spec.length_m * 1000))
     lo, hi = (round(1000 * d, 1) for d in ps.config.diameter_m)
-    return ProductModel(name=f"camshaft_{L:.0f}mm", length_mm=(L, L), diameter_mm=(lo, hi))
+    return ProductModel(name=f"camshaft_{L:.0f}mm", length_mm=(L, L), diameter_mm=(lo, hi), lobes=ps.spec.lobes,
+                        head_diameter_mm=round(2000 * ps.spec.head_radius_m, 1))
 
 
 def loop_plan_config(config: LoopConfig, ps: PalletScene) -> PlanConfig:

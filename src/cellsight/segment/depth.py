@@ -48,6 +48,27 @@ class DepthSegmenterConfig:
     min_relief_mm: float = 3.0  # centre line at least this much above the edges: a cylinder, not a floor strip
     full_relief_mm: float = 8.0  # relief that earns score 1
 
+    @classmethod
+    def for_shaft(cls, diameter_mm: tuple[float, float], length_mm: tuple[float, float],
+                  head_diameter_mm: float | None = None) -> DepthSegmenterConfig:
+        """Thresholds that encode the part's size, from its drawing (product.yaml): the shipped camshafts (42-45 mm,
+        500-800 mm, 64 mm flange) give exactly the defaults above.
+
+        - ``band_mm`` = d_max / 2 + 5.5: below the local top by more than the visible half of the body is support;
+        - ``local_mm`` = d_max / 2 + 1.5: the local-top window stays narrower than a shaft;
+        - ``step_mm`` = 1.5 x the flange's step (head_d - d_max) / 2, within 15-20 (a shaft's own steps never cut it,
+          the >= 30 mm gaps always do);
+        - ``min_length_m`` = min(0.12, 0.24 x length_min); ``max_width_m`` = max(2 d_min + 1, head_d + 10) mm (two
+          bodies side by side are wider; a flange is not);
+        - ``min_relief_mm`` / ``full_relief_mm`` = d_min / 14 and 4 d_min / 21 (a cylinder's relief grows with its
+          radius)."""
+        d_lo, d_hi = diameter_mm
+        head = head_diameter_mm if head_diameter_mm is not None else max(64.0, d_hi + 19.0)
+        return cls(step_mm=round(min(20.0, max(15.0, 1.5 * (head - d_hi) / 2)), 3), band_mm=round(d_hi / 2 + 5.5, 3),
+                   local_mm=round(d_hi / 2 + 1.5, 3), min_length_m=round(min(0.12, 0.24 * length_mm[0] / 1000), 4),
+                   max_width_m=round(max(2 * d_lo + 1, head + 10) / 1000, 4),
+                   min_relief_mm=round(d_lo / 14, 3), full_relief_mm=round(4 * d_lo / 21, 3))
+
 
 def _odd(n: float) -> int:
     k = max(1, int(round(n)))

@@ -35,14 +35,16 @@ MIN_VISIBLE = 0.5
 
 
 def simulate_pallets(root: Path, n: int, seed: int, scale: float = 0.5, layers: tuple[int, int] = TRAIN_LAYERS,
-                     progress: Callable | None = None) -> list[Path]:
+                     progress: Callable | None = None, variation: str = "default") -> list[Path]:
     """Render ``n`` pallets (both stations) under ``root`` (kept: a second call reuses them); the frame folders of
     those ``n`` pallets (a folder holding more pallets gives its first ``n``).
     ``root/sim.json`` records the seed, scale and layer range, so a folder is never reused for other pallets."""
     from cellsight.sim.scenes.pallet import PalletConfig, write_pallet_scene
 
     root = Path(root)
-    manifest = {"seed": int(seed), "scale": float(scale), "layers": [int(layers[0]), int(layers[1])]}
+    manifest: dict[str, Any] = {"seed": int(seed), "scale": float(scale), "layers": [int(layers[0]), int(layers[1])]}
+    if variation != "default":  # (default folders keep their old manifest)
+        manifest["variation"] = variation
     mpath = root / "sim.json"
     if mpath.is_file():
         old = json.loads(mpath.read_text())
@@ -55,7 +57,7 @@ def simulate_pallets(root: Path, n: int, seed: int, scale: float = 0.5, layers: 
         p = root / f"pallet_{i:05d}"
         if not (p / "gt.json").is_file():
             write_pallet_scene(p, seed, i, PalletConfig(length_class=LENGTHS[i % 3], layers=layers,
-                                                        image_scale=scale))
+                                                        image_scale=scale, variation=variation))
     return find_frames([root / f"pallet_{i:05d}" for i in range(n)])
 
 

@@ -155,3 +155,24 @@ def test_load_handeye(tmp_path):
         path.write_text(text)
         with pytest.raises(ConfigError, match=msg):
             load_handeye(path)
+
+
+@pytest.mark.parametrize("overlap_mm", [3.0, 6.0])
+def test_covered_when_a_neighbour_overlaps_only_slightly(overlap_mm):
+    """Top row 5 slid toward the exposed lower row 4 until their footprints (lobes included) overlap by only a few
+    mm: a magnet on lower row 4 would still drag row 5, so it is covered; lower row 6 stays free."""
+    ps = make_pallet_scene(SEED, 9, PalletConfig(layers=(2, 2), top_remaining=(16, 16), image_scale=0.5))
+    first_top, low4, low6 = 3 + 16, 3 + 4, 3 + 6
+    ps.remove(first_top + 4)
+    ps.remove(first_top + 6)
+    reach = 2 * (ps.spec.radius_m + ps.spec.lobe_lift_m)  # axis distance at which the footprints touch
+    gap = abs(ps.parts[first_top + 5].T_world_part[1, 3] - ps.parts[low4].T_world_part[1, 3])
+    ps.parts[first_top + 5].T_world_part[1, 3] -= gap - (reach - overlap_mm / 1000)
+    assert ps.covered(low4) and not ps.covered(low6)
+    v = ps.view(0)
+    cap = shot(ps, v)
+    plan = plan_frame(cap.frame, PlanConfig(grasp=GraspConfig(part_length_m=ps.spec.length_m)), ps.T_robot_camera(v))
+    by_part = {true_part(cap, plan.instances.masks[k]): iid for k, iid in enumerate(plan.ids)}
+    assert low4 in by_part and low6 in by_part, "both exposed shafts are segmented"
+    assert plan.grasps[plan.index(by_part[low4])].covered and by_part[low4] not in plan.pick_order
+    assert by_part[low6] in plan.pick_order

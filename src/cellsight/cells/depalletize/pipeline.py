@@ -17,7 +17,7 @@ from cellsight.cells.depalletize.product import ProductModel, load_product
 from cellsight.cells.depalletize.verify import ShaftFit, depth_noise_m, verify_shaft
 from cellsight.core.frame import RGBDFrame
 from cellsight.core.instances import Instances
-from cellsight.segment.depth import get_segmenter
+from cellsight.segment.depth import DepthSegmenter, DepthSegmenterConfig, Segmenter, get_segmenter
 
 #: Height bands of this size (below the highest top) group shafts into layers (layers are ~60 mm apart); within a
 #: band the pick order walks the image rows, so it does not flicker with sensor noise between captures.
@@ -51,6 +51,15 @@ def plan_config(product: ProductModel, *, product_given: bool = True, diameter_m
     grasp = GraspConfig(radius_m=diameter_mm / 2000,
                         part_length_m=None if part_length_mm is None else part_length_mm / 1000)
     return PlanConfig(segmenter=segmenter, grasp=grasp, product=product)
+
+
+def segmenter_for(config: PlanConfig) -> Segmenter:
+    """The plan's segmenter; the depth segmenter gets the thresholds of the product's size (``config.product``, else
+    camshaft_any: for the shipped products these are DepthSegmenterConfig's defaults)."""
+    if config.segmenter != "depth":
+        return get_segmenter(config.segmenter)
+    p = config.product or load_product(None)
+    return DepthSegmenter(DepthSegmenterConfig.for_shaft(p.diameter_mm, p.length_mm, p.head_diameter_mm))
 
 
 def refine_with_depth(masks: np.ndarray, depth_m: np.ndarray, band_m: float, grow_px: int = 0) -> np.ndarray:
@@ -148,7 +157,7 @@ def plan_frame(frame: RGBDFrame, config: PlanConfig | None = None, T_robot_camer
     """Segment, estimate grasps, reject covered / cut / low-score shafts, order the rest highest first."""
     config = config or PlanConfig()
     t0 = time.perf_counter()
-    inst = get_segmenter(config.segmenter).segment(frame)
+    inst = segmenter_for(config).segment(frame)
     if config.depth_band_m is not None and len(inst) and config.segmenter != "depth" and frame.depth_m is not None:
         grow = max(1, round(config.depth_grow_m * frame.intrinsics.fx / float(np.nanmedian(frame.depth_m))))
         inst = Instances.from_masks(refine_with_depth(inst.masks, frame.depth_m, config.depth_band_m, grow),

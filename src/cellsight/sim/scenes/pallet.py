@@ -8,7 +8,9 @@ that can be seen are meshed: the top non-empty layer and every layer down to the
 are one box ("stack" block) whose top is the bottom of the lowest meshed layer. The stack's height is the real one.
 
 Randomness: scene i of seed S uses ``default_rng([S, i, stream, ...])``: the product and layer count (stream 0),
-layer k's jitter and lobe phases (stream 1, k), the camera mount (stream 2), sensor noise (stream 3, capture).
+layer k's jitter and lobe phases (stream 1, k), the camera mount (stream 2), sensor noise (stream 3, capture), and
+with ``PalletConfig.variation`` other than "default" the pallet's look (stream 4: shaft geometry, finish, layer
+pattern, separators, deck, light, sensor noise; ``pallet_variation.py``).
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ from cellsight.core.transforms import invert, make_transform, rotation_about
 from cellsight.sim import primitives as prim
 from cellsight.sim.render import RenderConfig
 from cellsight.sim.scene import Body, Light, Material, Scene, View
+from cellsight.sim.scenes.pallet_variation import DECKS, PalletLook, draw_look, get_variation
 from cellsight.sim.sensors import get_sensor
 
 CLASSES = {0: "background", 1: "pallet", 2: "stack", 3: "camshaft"}
@@ -58,6 +61,9 @@ class CamshaftSpec:
     neck_length_m: float = 0.030
     tail_radius_m: float = 0.015
     tail_length_m: float = 0.045
+    journals: int = 0  # bearing journals between the lobes (none on the default product)
+    journal_width_m: float = 0.022
+    journal_lift_m: float = 0.0025
 
     @property
     def radius_m(self) -> float:
@@ -83,10 +89,18 @@ class CamshaftSpec:
             lobe = prim.cylinder(rl, self.lobe_width_m, SEGMENTS).transformed(
                 make_transform(None, [e * math.cos(phi), e * math.sin(phi), 0.0]))
             parts.append(along(lobe, float(x0)))
+        if self.journals:
+            xj = np.linspace(xs[0], xs[-1] + self.lobe_width_m - self.journal_width_m, self.journals + 2)[1:-1]
+            for x0 in xj:
+                parts.append(along(prim.cylinder(r + self.journal_lift_m, self.journal_width_m, SEGMENTS), float(x0)))
         return prim.Mesh.concat(parts)
 
     def to_dict(self) -> dict[str, Any]:
-        return {k: round(float(v), 6) if isinstance(v, float) else v for k, v in self.__dict__.items()}
+        d = {k: round(float(v), 6) if isinstance(v, float) else v for k, v in self.__dict__.items()}
+        if not self.journals:  # the default product's gt.json stays as it was
+            for k in ("journals", "journal_width_m", "journal_lift_m"):
+                d.pop(k)
+        return d
 
 
 @dataclass(frozen=True)
@@ -108,6 +122,8 @@ class PalletConfig:
     stations_y_m: tuple[float, ...] = (-0.3, 0.3)  # gantry stations along world y
     camera_tilt_deg: float = 0.5  # uniform +- mount tilt about x and y (drawn once per scene)
     sensor: str = "fm811"
+    #: "default" (the scenes above), "randomised" (training) or "shifted" (held out): pallet_variation.py
+    variation: str = "default"
     image_scale: float = 1.0  # < 1 renders a smaller image with the same field of view (tests)
     render: RenderConfig = field(default_factory=lambda: RenderConfig(
         exposure_jitter=0.08, wb_jitter=0.02, blur_sigma_px=0.5, read_noise=0.004, shot_noise=0.0005))
@@ -144,6 +160,7 @@ class PalletScene:
     T_world_robot: np.ndarray
     R_mount: np.ndarray  # camera mount rotation (world <- camera), tilt included
     _meshes: dict[int, prim.Mesh] = field(default_factory=dict, repr=False)
+    look: PalletLook | None = None  # the drawn variation (None: the default scene)
 
     # ---- geometry -------------------------------------------------------------------------------------------
     def axis_z(self, layer: int) -> float:
@@ -195,9 +212,15 @@ class PalletScene:
         return self._meshes[pid]
 
     def build_scene(self) -> Scene:
-        c, scene = self.config, Scene(ambient=(0.22, 0.22, 0.23))
+        c, look = self.config, self.look
+        amb = (0.22, 0.22, 0.23) if look is None else (look.ambient, look.ambient, look.ambient * 1.045)
+        scene = Scene(ambient=amb)
         wood = Material((0.42, 0.30, 0.18), specular=0.05, roughness=0.8, texture="wood", texture_scale_m=0.01,
                         texture_strength=0.2, texture_seed=self.seed)
+        if look is not None:
+            alb, spec, rough, tex, strength = DECKS[look.deck]
+            wood = Material(alb, specular=spec, roughness=rough, texture=tex, texture_scale_m=0.01,
+                            texture_strength=strength, texture_seed=self.seed)
         scene.add(Body("pallet", prim.box((c.pallet_size_m, c.pallet_size_m, c.pallet_height_m)),
                        make_transform(None, [0, 0, -c.pallet_height_m / 2]), wood, 1, PALLET_ID))
         layers = self.meshed_layers()
@@ -208,15 +231,52 @@ class PalletScene:
                            Material((0.25, 0.25, 0.26), specular=0.2, roughness=0.5), 2, STACK_ID))
         steel = Material((0.56, 0.57, 0.58), specular=0.6, roughness=0.35, metallic=True, texture="brushed",
                          texture_scale_m=0.001, texture_strength=0.1, texture_seed=self.seed + 1)
+        if look is not None:
+            steel = Material(look.albedo, specular=look.specular, roughness=look.roughness, metallic=True,
+                             texture=look.texture, texture_scale_m=0.001 if look.texture == "brushed" else 0.003,
+                             texture_strength=look.texture_strength, texture_seed=self.seed + 1)
+            self._add_separators(scene, layers)
         for pid in sorted(self.present):
             if self.parts[pid].layer in layers:
                 scene.add(Body("camshaft", self.part_mesh(pid), self.parts[pid].T_world_part, steel, 3, pid))
         top = self.top_z()
+        if look is not None:
+            for lamp in look.lights:
+                p = np.array([lamp["offset_m"][0], lamp["offset_m"][1], top + lamp["offset_m"][2]])
+                scene.lights.append(Light("point", tuple(p), intensity=lamp["level"] * float(np.sum(
+                    (p - [0, 0, top]) ** 2)), color=tuple(lamp["color"])))
+            return scene
         # Two hall lights, off the camera axis so the specular highlight of a shaft falls beside its top line.
         for x, y in ((1.2, 0.9), (-1.0, -1.1)):
             p = np.array([x, y, top + 2.2])
             scene.lights.append(Light("point", tuple(p), intensity=0.55 * float(np.sum((p - [0, 0, top]) ** 2))))
         return scene
+
+    def _add_separators(self, scene: Scene, layers: list[int]) -> None:
+        """Thin sheets (class "stack") on every meshed layer that carries another: seen where the top layer is
+        partly emptied, instead of the shafts below."""
+        t = self.look.separator_m if self.look is not None else 0.0
+        top = max((self.parts[i].layer for i in self.present), default=-1)
+        if t <= 0:
+            return
+        s, c = self.spec, self.config
+        size = (s.length_m + 0.04, c.rows * c.row_pitch_m + 0.02, t)
+        board = Material(self.look.separator_color, specular=0.05, roughness=0.9, texture="grain",
+                         texture_scale_m=0.004, texture_strength=0.1, texture_seed=self.seed + 2)
+        for k in layers:
+            if k < top:
+                z = self.axis_z(k) + s.radius_m + max(s.lobe_lift_m, s.journal_lift_m) + 0.002 + t / 2
+                scene.add(Body("separator", prim.box(size), make_transform(None, [0, 0, z]), board, 2, STACK_ID))
+
+    def sensor(self) -> Any:
+        """The sensor model of ``config.sensor``, its depth noise scaled by the variation's ``noise_scale``."""
+        sensor = get_sensor(self.config.sensor)
+        k = 1.0 if self.look is None else self.look.noise_scale
+        if k != 1.0 and hasattr(sensor, "s1_m"):
+            sensor = replace(sensor, s1_m=sensor.s1_m * k, s2_m=sensor.s2_m * k)
+        elif k != 1.0 and hasattr(sensor, "subpixel_sigma"):
+            sensor = replace(sensor, subpixel_sigma=sensor.subpixel_sigma * k)
+        return sensor
 
     def intrinsics(self) -> Any:
         K = get_sensor(self.config.sensor).default_intrinsics()
@@ -252,6 +312,7 @@ class PalletScene:
             "rows": self.config.rows, "meshed_layers": self.meshed_layers(),
             "T_world_robot": np.round(self.T_world_robot, 9).tolist(), "parts": parts,
             "classes": {str(k): v for k, v in CLASSES.items()},
+            **({} if self.look is None else {"variation": self.look.to_dict()}),
         }
 
     def view_ground_truth(self, view: View, instance_ids: np.ndarray) -> dict[str, Any]:
@@ -292,12 +353,18 @@ def make_pallet_scene(seed: int, index: int, config: PalletConfig | None = None)
     c = config or PalletConfig()
     if c.length_class not in LENGTH_CLASSES:
         raise UsageError(f"unknown length class {c.length_class!r}; choose one of {', '.join(LENGTH_CLASSES)}")
+    get_variation(c.variation)
+    look = draw_look(c.variation, seed, index, c.length_class)
+    c = c if look is None else _apply_look(c, look)
     if not (0 <= c.layers[0] <= c.layers[1] and 0 <= c.top_remaining[0] <= c.top_remaining[1] <= c.rows):
         raise UsageError(f"bad layer/top_remaining ranges {c.layers} / {c.top_remaining} (rows {c.rows})")
     rng = np.random.default_rng([seed, index, _SCENE])
     lo, hi = LENGTH_CLASSES[c.length_class]
     spec = CamshaftSpec(round(float(rng.uniform(lo, hi)), 4), round(float(rng.uniform(*c.diameter_m)), 5),
                         round(float(rng.uniform(*MASS_KG[c.length_class])), 2))
+    if look is not None:  # the look's shaft: its length, a diameter inside its line's range, mass ~ length
+        spec = replace(spec, length_m=look.length_m, diameter_m=round(sum(look.diameter_range_m) / 2, 5),
+                       mass_kg=round(spec.mass_kg * look.length_m / ((lo + hi) / 2), 2), **look.shaft)
     n_layers = int(rng.integers(c.layers[0], c.layers[1] + 1))
     n_top = int(rng.integers(c.top_remaining[0], c.top_remaining[1] + 1))
     top_rows = set(rng.choice(c.rows, n_top, replace=False).tolist()) if n_layers else set()
@@ -312,6 +379,8 @@ def make_pallet_scene(seed: int, index: int, config: PalletConfig | None = None)
             head = 1 if (row + k) % 2 == 0 else -1  # neighbours (and layers) alternate head-to-tail
             R = rotation_about("z", yaw + (0.0 if head > 0 else math.pi))
             centre = np.array([d[0], (row - (c.rows - 1) / 2) * c.row_pitch_m + d[1], 0.0])
+            if look is not None:  # every other layer offset across the rows: neighbours of the next overlap
+                centre[1] += (k % 2) * look.layer_offset_m
             origin = centre - R[:, 0] * L / 2
             origin[2] = spec.head_radius_m + k * c.layer_pitch_m
             pid = FIRST_PART_ID + k * c.rows + row
@@ -322,7 +391,21 @@ def make_pallet_scene(seed: int, index: int, config: PalletConfig | None = None)
     R_mount = np.diag([1.0, -1.0, -1.0]) @ rotation_about("x", tilt[0]) @ rotation_about("y", tilt[1])
     # Robot base beside the pallet (in front of it along -y), turned to face it.
     T_world_robot = make_transform(rotation_about("z", math.pi / 2), [0.0, -1.05, 0.0])
-    return PalletScene(seed, index, c, spec, n_layers, parts, present, T_world_robot, R_mount)
+    return PalletScene(seed, index, c, spec, n_layers, parts, present, T_world_robot, R_mount, look=look)
+
+
+def _apply_look(c: PalletConfig, look: PalletLook) -> PalletConfig:
+    """The config a varied pallet really has (rows, pitches, jitter, the line's diameter range, mount tilt), so that
+    every reader of ``PalletScene.config`` (the pick loop, the benchmarks) sees the drawn stack."""
+    s = look.shaft
+    lift = max(s["lobe_lift_m"], s["journal_lift_m"])
+    r = sum(look.diameter_range_m) / 4
+    pitch = 2 * (r + lift) + look.separator_m + 0.004  # lobes of two layers never interpenetrate
+    return replace(c, rows=look.rows, row_pitch_m=look.row_pitch_m, layer_pitch_m=round(pitch, 5),
+                   jitter_mm=look.jitter_mm, yaw_jitter_deg=look.yaw_jitter_deg, diameter_m=look.diameter_range_m,
+                   camera_tilt_deg=look.tilt_deg,
+                   pallet_size_m=max(c.pallet_size_m, look.rows * look.row_pitch_m + 0.05),
+                   top_remaining=(min(c.top_remaining[0], look.rows), min(c.top_remaining[1], look.rows)))
 
 
 def sensor_rng(scene: PalletScene, capture_index: int) -> np.random.Generator:
@@ -338,7 +421,7 @@ def write_pallet_scene(out_dir: str | Path, seed: int, index: int, config: Palle
     ps = make_pallet_scene(seed, index, config)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    renderer, sensor = Renderer(ps.build_scene()), get_sensor(ps.config.sensor)
+    renderer, sensor = Renderer(ps.build_scene()), ps.sensor()
     gt = ps.ground_truth()
     gt["views"] = {}
     for k in range(len(ps.config.stations_y_m)):
