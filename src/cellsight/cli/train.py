@@ -146,6 +146,9 @@ def masknet(
                                                            "reused when it already holds the same pallets."),
     lr0: float = typer.Option(0.01, "--lr0", min=1e-6, help="Peak learning rate (annealed to 0.0001)."),
     seed: int = typer.Option(0, "--seed", min=0),
+    variation: str = typer.Option("default", "--variation", help="Simulated pallets: default (the shipped model's) "
+                                  "| randomised (shafts, finish, layers, light: docs/simulator.md); shifted is held "
+                                  "out for the benchmarks."),
 ) -> None:
     """MaskNet instance segmentation (RGB + XYZ) on simulated camshaft pallets; lite trains in under an hour."""
     _need_torch()
@@ -154,10 +157,12 @@ def masknet(
 
     if preset not in PRESETS:
         raise UsageError(f"--preset must be one of {', '.join(PRESETS)}, got {preset!r}")
+    if variation not in ("default", "randomised"):
+        raise UsageError(f"--variation must be default or randomised (shifted is held out), got {variation!r}")
     m = train(out, config, pallets, val, epochs=epochs, batch=batch, lr0=lr0, seed=seed, data_dirs=data or None,
               preset=PRESETS[preset], resume=resume, time_limit_min=time_limit, layers=parse_layers(layers),
               train_seed=TRAIN_SEED if train_seed is None else train_seed, sim_data=sim_data, init=init,
-              command=command_line(), progress=progress, log=say)
+              command=command_line(), progress=progress, log=say, variation=variation)
     last = m["history"][-1]
     say(f"wrote {out}/masknet.onnx ({m['params'] / 1e6:.2f} M parameters, {m['train_s'] / 60:.1f} min): validation "
         f"F1 {last['val_f1']:.3f}, mean mask IoU {last['val_mean_iou']:.3f}; copy masknet.onnx, masknet.json, "

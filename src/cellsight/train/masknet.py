@@ -173,6 +173,7 @@ class _Run:
     sim_data: Path | None
     init: Path | None
     command: str | None
+    variation: str = "default"  # simulated pallets' variation (sim/scenes/pallet_variation.py)
 
 
 @dataclass(frozen=True)
@@ -229,8 +230,10 @@ def _frames(r: _Run, progress: Callable | None) -> tuple[list[Path], list[Path]]
         n_va = max(1, len(frames) // 10)
         return frames[:-n_va], frames[-n_va:]
     sim_root = Path(r.sim_data) if r.sim_data else r.out / "data"
-    return (simulate_pallets(sim_root / "train", r.n_train, r.train_seed, layers=r.layers, progress=progress),
-            simulate_pallets(sim_root / "val", r.n_val, VAL_SEED, layers=r.layers, progress=progress))
+    return (simulate_pallets(sim_root / "train", r.n_train, r.train_seed, layers=r.layers, progress=progress,
+                             variation=r.variation),
+            simulate_pallets(sim_root / "val", r.n_val, VAL_SEED, layers=r.layers, progress=progress,
+                             variation=r.variation))
 
 
 def _build_model(cfg: MaskNetConfig, init_state: dict[str, Any] | None, init: Path | None, log: Callable) -> Any:
@@ -306,7 +309,7 @@ def train(out_dir: str | Path, config: str | MaskNetConfig = "lite", n_train: in
           preset: ClassPreset = PALLET, resume: bool = False, time_limit_min: float | None = None,
           layers: tuple[int, int] = TRAIN_LAYERS, train_seed: int = TRAIN_SEED, sim_data: Path | None = None,
           init: Path | None = None, command: str | None = None, progress: Callable | None = None,
-          log: Callable = print) -> dict[str, Any]:
+          log: Callable = print, variation: str = "default") -> dict[str, Any]:
     """Train, export ``out_dir/masknet.onnx`` + ``masknet.json`` + MODEL_CARD.md + metrics.json; returns metrics.
 
     ``data_dirs``: train on these labelled frame folders instead of simulating pallets (then validation is the
@@ -320,7 +323,7 @@ def train(out_dir: str | Path, config: str | MaskNetConfig = "lite", n_train: in
     from cellsight.segment.metrics import f1_score
 
     r = _Run(Path(out_dir), n_train, n_val, epochs, batch, lr0, lrf, momentum, weight_decay, seed, data_dirs,
-             time_limit_min, layers, train_seed, sim_data, init, command)
+             time_limit_min, layers, train_seed, sim_data, init, command, variation)
     if resume and not (r.out / "checkpoint.pt").is_file():  # refused before anything is rendered or written
         raise InputError(f"{r.out / 'checkpoint.pt'}: no checkpoint to resume from; leave out --resume to start "
                          "afresh")
@@ -380,7 +383,7 @@ def _export(r: _Run, model: Any, cfg: MaskNetConfig, va: InstanceDataset, n_trai
         "data": [str(d) for d in r.data_dirs] if r.data_dirs else "simulated pallets", "epochs_run": len(history),
         "epochs": r.epochs, "batch": r.batch, "lr0": r.lr0, "lrf": r.lrf, "momentum": r.momentum,
         "weight_decay": r.weight_decay, "seed": r.seed, "data_s": round(t_data, 1), "train_s": round(train_s, 1),
-        "time_limit_min": r.time_limit_min, "command": r.command,
+        "time_limit_min": r.time_limit_min, "command": r.command, "variation": r.variation,
         "history": history, "date": time.strftime("%Y-%m-%d"), "torch": torch.__version__,
     }
     (r.out / "masknet.json").write_text(json.dumps({"config": metrics["config"],
