@@ -25,6 +25,7 @@ import yaml
 
 from cellsight.core.camera import CameraIntrinsics
 from cellsight.core.errors import ConfigError, InputError, NoDataError, read_float, read_int
+from cellsight.core.files import check_yaml_nesting
 from cellsight.core.transforms import make_transform
 
 #: Squares along a board side: printed ChArUco boards have 5-15; 100 bounds the generated image and the detector.
@@ -65,7 +66,9 @@ class CharucoSpec:
         if p.stat().st_size > 1 << 20:
             raise ConfigError(f"{p}: {p.stat().st_size} bytes is too large for a board.yaml")
         try:
-            d = yaml.safe_load(p.read_bytes().decode("utf-8-sig")) or {}
+            text = p.read_bytes().decode("utf-8-sig")
+            check_yaml_nesting(text, str(p))
+            d = yaml.safe_load(text) or {}
         except UnicodeDecodeError:
             raise ConfigError(f"{p}: not a text file (board.yaml must be UTF-8 YAML)") from None
         except (yaml.YAMLError, RecursionError) as e:

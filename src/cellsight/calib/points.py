@@ -282,7 +282,7 @@ def load_handeye(path: str | os.PathLike[str]) -> np.ndarray:
         raise ConfigError(f"{p}: no T_robot_camera field (expected the T.json of `cellsight calibrate points`)")
     try:
         T = np.asarray(d["T_robot_camera"], float)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):  # OverflowError: an integer beyond float range
         raise ConfigError(f"{p}: T_robot_camera must be a 4x4 matrix of numbers") from None
     if d.get("method") == "pinv":
         if T.shape != (4, 4) or not np.all(np.isfinite(T)) or not np.allclose(T[3], [0, 0, 0, 1]):

@@ -6,6 +6,7 @@ from __future__ import annotations
 import functools
 import json
 import os
+import re
 import shutil
 import tempfile
 from collections.abc import Callable
@@ -27,6 +28,23 @@ def read_json(path: str | os.PathLike[str], missing: str) -> Any:
         raise ConfigError(f"{p}: not valid JSON ({e.__class__.__name__})") from None
     except OSError as e:
         raise InputError(f"{p}: cannot read ({e.strerror})") from None
+
+
+#: Flow collections ([...], {...}) nested deeper than this are not configuration: PyYAML's scanner takes time
+#: quadratic in the nesting (a 3000-deep "[[[..." of 3 kB takes ~0.5 s, 1 MiB of it hours), so refuse before parsing.
+MAX_YAML_FLOW_DEPTH = 64
+_FLOW_BRACKETS = re.compile(r"[\[\]{}]")
+
+
+def check_yaml_nesting(text: str, source: str) -> None:
+    """ConfigError "<source>: ..." when ``text`` nests [ / { more than MAX_YAML_FLOW_DEPTH deep (brackets inside
+    quoted strings count too: no real config comes near the limit)."""
+    depth = 0
+    for b in _FLOW_BRACKETS.findall(text):
+        depth = depth + 1 if b in "[{" else max(depth - 1, 0)
+        if depth > MAX_YAML_FLOW_DEPTH:
+            raise ConfigError(f"{source}: YAML nested more than {MAX_YAML_FLOW_DEPTH} levels deep; not a "
+                              "configuration file")
 
 
 @functools.cache

@@ -13,6 +13,7 @@ import os
 import threading
 import warnings
 import zipfile
+import zlib
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -292,7 +293,7 @@ def _npz_headers(z: Any, p: Path) -> None:
                 version = np.lib.format.read_magic(f)
                 read = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
                 shape, _, dtype = read(f)
-        except (KeyError, OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
+        except (KeyError, OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error, NotImplementedError) as e:
             raise InputError(f"{p}: not a readable .npz (field {name!r}: {e.__class__.__name__})") from None
         if dtype.hasobject:
             raise InputError(f"{p}: field {name!r} holds Python objects; only plain numeric/text arrays are read")
@@ -354,7 +355,8 @@ def _load_npz(p: Path, check_depth: bool) -> RGBDFrame:
         with np.load(p, allow_pickle=False) as z:
             _npz_headers(z, p)
             data = {k: z[k] for k in z.files}
-    except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile, zlib.error, NotImplementedError) as e:
+        # zlib.error: a corrupt deflate stream; NotImplementedError: zip flags or methods zipfile does not support
         raise InputError(f"{p}: not a readable .npz ({e.__class__.__name__})") from None
     rgb = _npz_image(data, "rgb", p, "rgb")
     depth_m = _npz_image(data, "depth_m", p, "metres")

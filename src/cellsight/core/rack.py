@@ -17,6 +17,7 @@ import numpy as np
 import yaml
 
 from cellsight.core.errors import ConfigError, InputError, read_float, read_floats, read_int
+from cellsight.core.files import check_yaml_nesting
 
 # Physical bounds of a rack. They keep a typo (22000 mm for 220 mm, rows: 5000) from reaching code that allocates
 # per-slot arrays or renders the rack (a 22 m rack of 22 mm slots is a million slots and tens of GB): refused here,
@@ -103,7 +104,9 @@ class RackModel:
         if p.stat().st_size > MAX_RACK_YAML_BYTES:
             raise ConfigError(f"{p}: {p.stat().st_size} bytes is too large for a rack.yaml")
         try:
-            d = yaml.safe_load(p.read_bytes().decode("utf-8-sig"))
+            text = p.read_bytes().decode("utf-8-sig")
+            check_yaml_nesting(text, str(p))
+            d = yaml.safe_load(text)
         except UnicodeDecodeError:
             raise ConfigError(f"{p}: not a text file (rack.yaml must be UTF-8 YAML)") from None
         except (yaml.YAMLError, RecursionError) as e:

@@ -17,7 +17,7 @@ def check_transform(T: np.ndarray | Sequence, name: str = "transform") -> np.nda
     """Return ``T`` as a float64 (4, 4) array, or raise InputError if it is not a proper rigid transform."""
     try:
         A = np.asarray(T, dtype=float)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):  # OverflowError: an integer beyond float range (JSON allows it)
         raise InputError(f"{name} must be a 4x4 matrix of numbers") from None
     if A.shape != (4, 4):
         raise InputError(f"{name} must be 4x4, got shape {A.shape}")

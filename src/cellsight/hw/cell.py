@@ -20,11 +20,14 @@ from typing import Any
 import numpy as np
 import yaml
 
-from cellsight.core.errors import ConfigError, InputError, UsageError
+from cellsight.core.errors import ConfigError, InputError, UsageError, read_float, read_floats
+from cellsight.core.files import check_yaml_nesting
 from cellsight.core.rack import RackModel
 from cellsight.hw.base import Arm, Camera, RackPlacement, load_gripper_camera, pose_from_xyzrpy
 from cellsight.hw.state import RackState
 
+#: Poses and heights in cell.yaml are within a robot's reach: 10 m catches metres-for-mm mix-ups and garbage.
+MAX_POSE_MM = 10_000.0
 CAMERAS = ("sim", "realsense")
 ARMS = ("sim", "xarm")
 
@@ -42,7 +45,9 @@ class CellConfig:
         if not p.is_file():
             raise InputError(f"{p}: no such cell file")
         try:
-            d = yaml.safe_load(p.read_text(encoding="utf-8")) or {}
+            text = p.read_text(encoding="utf-8-sig")
+            check_yaml_nesting(text, str(p))
+            d = yaml.safe_load(text) or {}
         except (yaml.YAMLError, UnicodeDecodeError, RecursionError) as e:
             raise ConfigError(f"{p}: invalid YAML ({e.__class__.__name__})") from None
         if not isinstance(d, dict):
@@ -61,15 +66,14 @@ class CellConfig:
         v = self.raw.get(key)
         if not isinstance(v, list) or len(v) != 6:
             raise ConfigError(f"{self.source}: {key} must be [x, y, z, roll, pitch, yaw] in mm and degrees")
-        try:
-            return pose_from_xyzrpy([float(x) for x in v[:3]], [float(x) for x in v[3:]])
-        except (TypeError, ValueError):
-            raise ConfigError(f"{self.source}: {key} must hold numbers") from None
+        xyz = read_floats(v[:3], key, self.source, lo=-MAX_POSE_MM, hi=MAX_POSE_MM, unit=" mm")
+        rpy = read_floats(v[3:], key, self.source, lo=-360.0, hi=360.0, unit=" deg")
+        return pose_from_xyzrpy(list(xyz), list(rpy))
 
     def placement(self, rack: RackModel) -> RackPlacement:
-        return RackPlacement(rack, self.pose("rack_pose_mm_deg"),
-                             float(self.raw.get("grasp_above_top_mm", 45)) / 1000,
-                             float(self.raw.get("approach_above_top_mm", 150)) / 1000)
+        heights = (read_float(self.raw.get(k, default), k, self.source, 0.0, MAX_POSE_MM, " mm") / 1000
+                   for k, default in (("grasp_above_top_mm", 45), ("approach_above_top_mm", 150)))
+        return RackPlacement(rack, self.pose("rack_pose_mm_deg"), *heights)
 
 
 @dataclass

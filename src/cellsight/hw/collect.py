@@ -61,42 +61,76 @@ def choose_move(state: RackState, seed: int, step: int) -> tuple[Slot, Slot]:
 
 class Journal:
     """Append-only JSON lines, each flushed and fsynced before returning. A torn last line (crash mid-write) is
-    dropped on reading: its action had not started."""
+    skipped on reading (its action had not started) and cut off the file before the next append, so that a run
+    refused after reading leaves the journal as it found it."""
 
     def __init__(self, path: Path):
         self.path = path
+        self._keep: bytes | None = None  # the journal less its torn last line, written back by the next append
 
     def read(self) -> list[dict[str, Any]]:
+        """The events, each checked for its shape (InputError "<path>: line N ..." otherwise)."""
         if not self.path.exists():
             return []
-        lines = self.path.read_text().splitlines()
+        try:
+            lines = self.path.read_bytes().split(b"\n")
+        except OSError as e:
+            raise InputError(f"{self.path}: cannot read ({e.strerror})") from None
+        if lines and not lines[-1].strip():
+            lines.pop()
         events = []
         for i, line in enumerate(lines):
             try:
-                events.append(json.loads(line))
-            except json.JSONDecodeError:
+                events.append(_check_event(json.loads(line.decode("utf-8")), i + 1, self.path))
+            except (ValueError, RecursionError):  # JSONDecodeError and UnicodeDecodeError are ValueErrors
                 if i != len(lines) - 1:
                     raise InputError(f"{self.path}: line {i + 1} is corrupt (only the last line may be torn)") from None
-                self.path.write_text("".join(x + "\n" for x in lines[:-1]))  # drop the torn tail
+                self._keep = b"".join(x + b"\n" for x in lines[:-1])
         return events
 
     def append(self, event: dict[str, Any]) -> None:
+        if self._keep is not None:  # drop the torn tail first
+            write_atomic(self.path, self._keep)
+            self._keep = None
         with open(self.path, "a") as f:
             f.write(json.dumps(event) + "\n")
             f.flush()
             os.fsync(f.fileno())
 
 
-def replay(initial: RackState, events: list[dict[str, Any]]) -> tuple[RackState, int, dict[str, Any] | None]:
-    """(state after every placed move, number of placed moves, the pending move event with a 'picked' flag)."""
+def _check_event(e: Any, line: int, path: Path) -> dict[str, Any]:
+    """``e`` if it is an event object (a move has an integer step and src / dst slots [row, col])."""
+    if not isinstance(e, dict) or not isinstance(e.get("event"), str):
+        raise InputError(f"{path}: line {line} is not a journal event (an object with an 'event' name)")
+    if e["event"] == "move":
+        step = e.get("step")
+        slots = [e.get(k) for k in ("src", "dst")]
+        if isinstance(step, bool) or not isinstance(step, int) or not all(
+                isinstance(s, list) and len(s) == 2 and all(isinstance(v, int) and not isinstance(v, bool)
+                                                            and 0 <= v < 1 << 16 for v in s) for s in slots):
+            raise InputError(f"{path}: line {line}: a move needs an integer step and src / dst slots [row, col]")
+    return e
+
+
+def replay(initial: RackState, events: list[dict[str, Any]], source: str = "journal.jsonl"
+           ) -> tuple[RackState, int, dict[str, Any] | None]:
+    """(state after every placed move, number of placed moves, the pending move event with a 'picked' flag).
+    InputError "<source>: ..." when a move does not fit the rack or the state (events as ``Journal.read`` checks)."""
     state, done, pending = initial.copy(), 0, None
+    rows, cols = initial.shape
     for e in events:
         if e["event"] == "move":
+            if not all(0 <= e[k][0] < rows and 0 <= e[k][1] < cols for k in ("src", "dst")):
+                raise InputError(f"{source}: move of step {e['step']} ({e['src']} -> {e['dst']}) leaves the "
+                                 f"{rows}x{cols} rack")
             pending = dict(e, picked=False)
         elif e["event"] == "picked" and pending is not None:
             pending["picked"] = True
         elif e["event"] == "placed" and pending is not None:
-            state = state.moved(tuple(pending["src"]), tuple(pending["dst"]))  # type: ignore[arg-type]
+            try:
+                state = state.moved(tuple(pending["src"]), tuple(pending["dst"]))  # type: ignore[arg-type]
+            except InputError as err:
+                raise InputError(f"{source}: step {pending['step']} does not replay ({err})") from None
             done, pending = done + 1, None
     return state, done, pending
 
@@ -252,7 +286,7 @@ def collect_rearrange(camera: Camera, arm: Arm, rack: RackModel, initial: RackSt
     journal = Journal(out / "journal.jsonl")
     resumed = _open_dataset(out, rack, initial, settings)
     events = journal.read()
-    state, done, pending = replay(initial, events)
+    state, done, pending = replay(initial, events, str(journal.path))
     run = _Collection(out, arm, journal, after_journal or (lambda event, step: None), log or (lambda msg: None),
                       CollectResult(out, 0, done, 0, resumed), state, done, last_placed_move(events, done), done)
     if pending is not None:

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from cellsight.core.camera import CameraIntrinsics
-from cellsight.core.errors import ConfigError, InputError
+from cellsight.core.errors import ConfigError, InputError, read_float, read_int
 from cellsight.core.transforms import check_transform, make_transform
 
 
@@ -19,11 +19,15 @@ def load_intr(path: str | os.PathLike[str]) -> CameraIntrinsics:
     if not p.is_file():
         raise InputError(f"{p}: no such .intr file")
     try:
-        d = json.loads(p.read_text())
-        return CameraIntrinsics(int(d["_width"]), int(d["_height"]), float(d["_fx"]), float(d["_fy"]),
-                                float(d["_cx"]), float(d["_cy"]))
-    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as e:
+        d = json.loads(p.read_text(encoding="utf-8-sig"))
+        src = str(p)
+        w, h = (read_int(d[k], k, src) for k in ("_width", "_height"))
+        return CameraIntrinsics(w, h, *(read_float(d[k], k, src) for k in ("_fx", "_fy", "_cx", "_cy")))
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError, RecursionError) as e:
         raise ConfigError(f"{p}: not an AUTOLAB .intr file ({e.__class__.__name__})") from None
+    except ConfigError as e:
+        msg = str(e)
+        raise ConfigError(msg if msg.startswith(str(p)) else f"{p}: {msg}") from None
 
 
 def load_tf(path: str | os.PathLike[str]) -> tuple[str, str, np.ndarray]:
@@ -31,7 +35,11 @@ def load_tf(path: str | os.PathLike[str]) -> tuple[str, str, np.ndarray]:
     p = Path(path)
     if not p.is_file():
         raise InputError(f"{p}: no such .tf file")
-    lines = [ln.strip() for ln in p.read_text().splitlines() if ln.strip()]
+    try:
+        text = p.read_text(encoding="utf-8-sig")
+    except UnicodeDecodeError:
+        raise ConfigError(f"{p}: not an AUTOLAB .tf file (not UTF-8 text)") from None
+    lines = [ln.strip() for ln in text.splitlines() if ln.strip()]
     try:
         t = [float(x) for x in lines[2].split()]
         R = np.array([[float(x) for x in ln.split()] for ln in lines[3:6]])

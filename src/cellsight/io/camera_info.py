@@ -13,6 +13,7 @@ import yaml
 
 from cellsight.core.camera import CameraIntrinsics
 from cellsight.core.errors import ConfigError, InputError, read_float, read_floats, read_int
+from cellsight.core.files import check_yaml_nesting
 
 FORMATS = ("camera_json", "ros", "ros1_msg", "ros2_msg", "open3d", "realsense")
 
@@ -114,7 +115,7 @@ def intrinsics_from_dict(d: dict[str, Any], fmt: str | None = None) -> CameraInt
             return from_open3d(d)
         if fmt == "realsense":
             return from_realsense(d)
-    except (KeyError, TypeError, ValueError) as e:
+    except (KeyError, TypeError, ValueError, OverflowError) as e:  # OverflowError: int(inf), a huge integer
         raise ConfigError(f"invalid {fmt} intrinsics: {e.__class__.__name__} {e}") from None
     raise ConfigError(f"unknown intrinsics format {fmt!r}; choose one of {', '.join(FORMATS)}")
 
@@ -137,10 +138,16 @@ def load_intrinsics(path: str | os.PathLike[str], fmt: str | None = None) -> Cam
     if not p.is_file():
         raise InputError(f"{p}: no such file")
     try:
-        text = p.read_text()
-        d = yaml.safe_load(text) if p.suffix.lower() in (".yaml", ".yml") else json.loads(text)
-    except (json.JSONDecodeError, yaml.YAMLError, UnicodeDecodeError) as e:
+        text = p.read_text(encoding="utf-8-sig")
+        if p.suffix.lower() in (".yaml", ".yml"):
+            check_yaml_nesting(text, str(p))
+            d = yaml.safe_load(text)
+        else:
+            d = json.loads(text)
+    except (json.JSONDecodeError, yaml.YAMLError, UnicodeDecodeError, RecursionError) as e:
         raise ConfigError(f"{p}: cannot parse ({e.__class__.__name__})") from None
+    except OSError as e:
+        raise InputError(f"{p}: cannot read ({e.strerror})") from None
     if not isinstance(d, dict):
         raise ConfigError(f"{p}: expected a mapping of fields")
     try:

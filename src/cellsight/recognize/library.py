@@ -100,8 +100,11 @@ class TypeLibrary:
         if p.exists() and p.is_dir():
             raise InputError(f"{p}: is a folder, expected a library file")
         existing = p.is_file() and p.stat().st_size > 0
-        if existing:
-            inspect_library(p)  # read-only: a foreign, newer or damaged file is refused untouched
+        # read-only: a foreign, newer or damaged file is refused untouched
+        info = inspect_library(p) if existing else {}
+        # a current library is opened without writing (a no-op schema transaction still bumps the file's change
+        # counter): a file that is refused later, on reading a damaged row, is left byte for byte as it was
+        current = info.get("schema") == SCHEMA_VERSION and info.get("application_id") == APPLICATION_ID
         p.parent.mkdir(parents=True, exist_ok=True)
         try:
             self.conn = sqlite3.connect(str(p), timeout=timeout_s, isolation_level=None)
@@ -109,18 +112,21 @@ class TypeLibrary:
             self.conn.execute("PRAGMA foreign_keys=ON")
             self.conn.execute(f"PRAGMA busy_timeout={int(timeout_s * 1000)}")
             self.conn.execute("PRAGMA synchronous=NORMAL")  # safe with WAL: a crash loses at most the last commit
-            with self._tx():
-                for stmt in _statements():  # executescript would COMMIT our transaction implicitly
-                    self.conn.execute(stmt)
-                self.conn.execute("INSERT OR IGNORE INTO meta(key, value) VALUES ('schema_version', ?)",
-                                  (SCHEMA_VERSION,))
-                self.conn.execute(f"PRAGMA application_id={APPLICATION_ID}")
+            if not current:
+                self._create_schema()
         except sqlite3.DatabaseError as e:
-            raise InputError(f"{p}: not a cellsight type library ({e})") from None
+            raise InputError(f"{p}: not a cellsight type library ({_line(e)})") from None
         v = self.conn.execute("SELECT value FROM meta WHERE key='schema_version'").fetchone()
         if v is None or v[0] != SCHEMA_VERSION:
             raise InputError(f"{p}: library schema {v[0] if v else '?'} is not supported (expected {SCHEMA_VERSION})")
         self.path = p
+
+    def _create_schema(self) -> None:
+        with self._tx():
+            for stmt in _statements():  # executescript would COMMIT our transaction implicitly
+                self.conn.execute(stmt)
+            self.conn.execute("INSERT OR IGNORE INTO meta(key, value) VALUES ('schema_version', ?)", (SCHEMA_VERSION,))
+            self.conn.execute(f"PRAGMA application_id={APPLICATION_ID}")
 
     def close(self) -> None:
         self.conn.close()
@@ -166,22 +172,34 @@ class TypeLibrary:
             raise InputError(f"{self.path}: type {r[0]}'s prototype is damaged ({type(blob).__name__} of "
                              f"{len(blob) if isinstance(blob, bytes) else '?'} bytes); {RECOVER}")
         proto = np.frombuffer(blob, np.float32).copy()
-        return TubeType(int(r[0]), r[1], proto, float(r[3]), int(r[4]), r[5], r[6])
+        if not (r[1] is None or isinstance(r[1], str)):
+            raise InputError(f"{self.path}: type {r[0]}'s name is damaged ({type(r[1]).__name__}); {RECOVER}")
+        try:
+            return TubeType(int(r[0]), r[1], proto, float(r[3]), int(r[4]), r[5], r[6])
+        except (TypeError, ValueError, OverflowError):  # a column of the wrong type ('many' observations)
+            raise InputError(f"{self.path}: type {str(r[0])[:20]}'s record is damaged (spread {str(r[3])[:20]!r}, "
+                             f"n_obs {str(r[4])[:20]!r}); {RECOVER}") from None
+
+    def _fetch(self, sql: str, args: tuple = ()) -> list[tuple]:
+        """Rows of a query; InputError when SQLite finds the file damaged (a bad page, text that is not UTF-8)."""
+        try:
+            return self.conn.execute(sql, args).fetchall()
+        except (sqlite3.DatabaseError, ValueError) as e:  # ValueError: text that is not UTF-8
+            raise InputError(f"{self.path}: the library is damaged ({_line(e)}); {RECOVER}") from None
 
     def types(self) -> list[TubeType]:
-        rows = self.conn.execute("SELECT id, name, prototype, spread, n_obs, created_at, updated_at FROM types "
-                                 "ORDER BY id").fetchall()
+        rows = self._fetch("SELECT id, name, prototype, spread, n_obs, created_at, updated_at FROM types ORDER BY id")
         return [self._row(r) for r in rows]
 
     def get(self, type_id: int) -> TubeType:
-        r = self.conn.execute("SELECT id, name, prototype, spread, n_obs, created_at, updated_at FROM types "
-                              "WHERE id=?", (int(type_id),)).fetchone()
-        if r is None:
+        rows = self._fetch("SELECT id, name, prototype, spread, n_obs, created_at, updated_at FROM types WHERE id=?",
+                           (int(type_id),))
+        if not rows:
             raise UsageError(f"no type with id {type_id} in {self.path}")
-        return self._row(r)
+        return self._row(rows[0])
 
     def observations(self, type_id: int) -> np.ndarray:
-        rows = self.conn.execute("SELECT feature FROM observations WHERE type_id=? ORDER BY id", (type_id,)).fetchall()
+        rows = self._fetch("SELECT feature FROM observations WHERE type_id=? ORDER BY id", (type_id,))
         if any(not isinstance(r[0], bytes) or len(r[0]) % 4 for r in rows):
             raise InputError(f"{self.path}: an observation of type {type_id} is damaged; {RECOVER}")
         if len({len(r[0]) for r in rows}) > 1:
@@ -271,6 +289,12 @@ class TypeLibrary:
             c.execute("DELETE FROM types WHERE id=?", (type_id,))
 
 
+def _line(e: object, limit: int = 200) -> str:
+    """``e`` as one line of at most ``limit`` characters (SQLite's messages may span lines)."""
+    s = " ".join(str(e).split())
+    return s if len(s) <= limit else s[: limit - 3] + "..."
+
+
 RECOVER = "restore a backup (`cellsight types restore BACKUP --library FILE`) or start a new library"
 
 
@@ -278,39 +302,43 @@ def inspect_library(path: Path) -> dict[str, object]:
     """Read-only look at an existing file: refuses (InputError) a file that is not SQLite, a foreign SQLite file, a
     library of a newer schema, or a damaged one; returns {"schema", "types", "observations"} for ours. Legacy
     libraries (from before the application id) are recognised by their tables and schema key."""
-    uri = f"{path.resolve().as_uri()}?mode=ro"
+    # With no -wal / -journal beside the file nothing has it open (the last connection removes its -wal) and there is
+    # nothing to recover: read it as immutable, so that a read-only look at a WAL-mode file does not leave a -shm and
+    # an empty -wal behind (a read-only connection cannot remove them).
+    busy = any(path.with_name(path.name + s).exists() for s in ("-wal", "-journal"))
+    uri = f"{path.resolve().as_uri()}?mode=ro{'' if busy else '&immutable=1'}"
     try:
         conn = sqlite3.connect(uri, uri=True, timeout=30.0)
     except sqlite3.Error as e:
-        raise InputError(f"{path}: cannot open ({e})") from None
+        raise InputError(f"{path}: cannot open ({_line(e)})") from None
     try:
         try:
             app_id = conn.execute("PRAGMA application_id").fetchone()[0]
             tables = {r[0] for r in conn.execute("SELECT name FROM sqlite_master WHERE type='table'")}
-        except sqlite3.DatabaseError as e:
-            raise InputError(f"{path}: not a cellsight type library ({e})") from None
+        except (sqlite3.DatabaseError, ValueError) as e:  # ValueError: a table name that is not UTF-8
+            raise InputError(f"{path}: not a cellsight type library ({_line(e)})") from None
         if app_id not in (0, APPLICATION_ID) or (app_id == 0 and tables and not tables <= _OUR_TABLES):
             extra = sorted(tables - _OUR_TABLES)[:3]
             raise InputError(f"{path}: not a cellsight type library (another application's SQLite file"
                              f"{', tables ' + ', '.join(extra) if extra else ''}); it was left unchanged")
         if not tables:
-            return {"schema": None, "types": 0, "observations": 0}
+            return {"schema": None, "types": 0, "observations": 0, "application_id": app_id}
         try:
             check = [r[0] for r in conn.execute("PRAGMA quick_check")]
             v = conn.execute("SELECT value FROM meta WHERE key='schema_version'").fetchone()
             n_types = conn.execute("SELECT COUNT(*) FROM types").fetchone()[0]
             n_obs = conn.execute("SELECT COUNT(*) FROM observations").fetchone()[0]
-        except sqlite3.DatabaseError as e:
-            raise InputError(f"{path}: the library is damaged ({e}); {RECOVER}") from None
-        if check != ["ok"]:
-            raise InputError(f"{path}: the library is damaged ({check[0]}); {RECOVER}")
+        except (sqlite3.DatabaseError, ValueError) as e:
+            raise InputError(f"{path}: the library is damaged ({_line(e)}); {RECOVER}") from None
+        if check != ["ok"]:  # quick_check's rows are multi-line ("*** in database main ***\nPage 3: ...")
+            raise InputError(f"{path}: the library is damaged ({_line(' '.join(map(str, check[:3])))}); {RECOVER}")
         if v is None:
             raise InputError(f"{path}: not a cellsight type library (no schema version); it was left unchanged")
         if v[0] != SCHEMA_VERSION:
-            newer = v[0].isdigit() and int(v[0]) > int(SCHEMA_VERSION)
+            newer = isinstance(v[0], str) and v[0].isdigit() and int(v[0]) > int(SCHEMA_VERSION)
             raise InputError(f"{path}: library schema {v[0]} is {'newer than this cellsight' if newer else 'unknown'}"
                              f" (expected {SCHEMA_VERSION}); it was left unchanged")
-        return {"schema": v[0], "types": int(n_types), "observations": int(n_obs)}
+        return {"schema": v[0], "types": int(n_types), "observations": int(n_obs), "application_id": app_id}
     finally:
         conn.close()
 

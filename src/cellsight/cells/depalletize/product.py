@@ -33,10 +33,13 @@ from typing import Any
 import yaml
 
 from cellsight.core.errors import ConfigError, InputError
+from cellsight.core.files import check_yaml_nesting
 
 PRODUCTS_DIR = Path(__file__).resolve().parent / "products"
 #: Bounds that no camshaft line exceeds: a product.yaml outside them is a typo (metres for millimetres, say).
 MAX_LENGTH_MM, MAX_DIAMETER_MM = 3000.0, 300.0
+#: A product.yaml is a dozen lines; anything past 1 MiB is not one.
+MAX_PRODUCT_YAML_BYTES = 1 << 20
 
 
 @dataclass(frozen=True)
@@ -106,8 +109,8 @@ class ProductModel:
                 raise ConfigError(f"{source}: tolerances must be a mapping")
             unknown = set(tol) - set(Tolerances.__dataclass_fields__)
             if unknown:
-                raise ConfigError(f"{source}: unknown tolerance {sorted(unknown)[0]!r}")
-            return cls(
+                raise ConfigError(f"{source}: unknown tolerance {sorted(map(str, unknown))[0]!r}")
+            model = dict(
                 name=str(d.get("name", Path(source).stem)),
                 kind=str(d.get("kind", "camshaft")),
                 length_mm=_range(d["length_mm"], "length_mm", source),
@@ -120,17 +123,25 @@ class ProductModel:
             )
         except KeyError as e:
             raise ConfigError(f"{source}: missing field {e.args[0]!r}") from None
+        prefix = f"product {model['name']}: "
+        try:
+            return cls(**model)  # type: ignore[arg-type]
+        except ConfigError as e:
+            raise ConfigError(f"{source}: {str(e).removeprefix(prefix)}") from None
 
     @classmethod
     def from_yaml(cls, path: str | Path) -> ProductModel:
         p = Path(path)
         try:
-            text = p.read_text()
+            if p.stat().st_size > MAX_PRODUCT_YAML_BYTES:
+                raise ConfigError(f"{p}: {p.stat().st_size} bytes is too large for a product.yaml")
+            text = p.read_text(encoding="utf-8-sig")
         except (OSError, UnicodeDecodeError) as e:
             raise InputError(f"{p}: cannot read product.yaml ({e.__class__.__name__})") from None
+        check_yaml_nesting(text, str(p))
         try:
             d = yaml.safe_load(text)
-        except yaml.YAMLError as e:
+        except (yaml.YAMLError, RecursionError) as e:
             raise ConfigError(f"{p}: not valid YAML ({e.__class__.__name__})") from None
         return cls.from_dict(d, str(p))
 
@@ -159,14 +170,23 @@ def load_product(spec: str | Path | None) -> ProductModel:
 
 
 def _num(v: Any, name: str, source: str) -> float:
-    if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
-        raise ConfigError(f"{source}: {name} must be a finite number, got {v!r}")
-    return float(v)
+    try:
+        f = float(v) if isinstance(v, int | float) and not isinstance(v, bool) else math.nan
+    except OverflowError:  # an integer beyond float range (YAML integers are unbounded)
+        f = math.inf
+    if not math.isfinite(f):
+        raise ConfigError(f"{source}: {name} must be a finite number, got {_shown(v)}")
+    return f
+
+
+def _shown(v: Any) -> str:
+    r = repr(v)
+    return r if len(r) <= 40 else r[:37] + "..."
 
 
 def _int(v: Any, name: str, source: str) -> int:
-    if isinstance(v, bool) or not isinstance(v, int):
-        raise ConfigError(f"{source}: {name} must be an integer, got {v!r}")
+    if isinstance(v, bool) or not isinstance(v, int) or abs(v) > 2**53:  # beyond 2**53: not a count, nor a float
+        raise ConfigError(f"{source}: {name} must be an integer, got {_shown(v)}")
     return int(v)
 
 

@@ -16,7 +16,7 @@ from typing import Any
 import cv2
 import numpy as np
 
-from cellsight.core.errors import InputError, NoDataError
+from cellsight.core.errors import CellsightError, InputError, NoDataError, read_float, read_int
 from cellsight.core.frame import RGBDFrame
 from cellsight.core.geometry import xyz_map
 from cellsight.core.instances import Instances
@@ -104,12 +104,24 @@ def load_model_config(folder: str | os.PathLike[str]) -> tuple[MaskNetConfig, De
     if not p.is_file():
         raise InputError(f"{p}: not found (train a model with `cellsight train masknet`)")
     try:
-        meta = json.loads(p.read_text())
+        meta = json.loads(p.read_text(encoding="utf-8-sig"))
+        if not isinstance(meta, dict) or not isinstance(meta.get("config"), dict):
+            raise InputError(f"{p}: not a MaskNet model description (no 'config' object)")
         cfg = MaskNetConfig.from_dict(meta["config"])
         dc = DecodeConfig(**meta.get("decode", {}))
-    except (ValueError, KeyError, TypeError) as e:
-        raise InputError(f"{p}: not a MaskNet model description ({e})") from None
+        src = f"{p}: decode"
+        read_float(dc.conf, "conf", src, 0.0, 1.0), read_float(dc.iou_nms, "iou_nms", src, 0.0, 1.0)
+        read_int(dc.max_det, "max_det", src, 1), read_int(dc.pre_nms, "pre_nms", src, 1)
+    except (ValueError, KeyError, TypeError, ArithmeticError, RecursionError) as e:  # ArithmeticError: heads: 0
+        raise InputError(f"{p}: not a MaskNet model description ({e.__class__.__name__}: {_short(e)})") from None
+    except CellsightError as e:  # the config's own checks (UsageError "patch must be even ..."): the file is wrong
+        raise InputError(str(e) if str(e).startswith(str(p)) else f"{p}: {_short(e)}") from None
     return cfg, dc, meta
+
+
+def _short(e: BaseException, limit: int = 160) -> str:
+    s = " ".join(str(e).split())
+    return s if len(s) <= limit else s[: limit - 3] + "..."
 
 
 class MaskNetSegmenter:
