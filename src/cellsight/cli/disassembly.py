@@ -44,11 +44,13 @@ def gaps(
     roi: str = typer.Option(None, "--roi", help="Camera-frame passthrough box xmin,xmax,ymin,ymax,zmin,zmax (m)."),
     overlay: bool = typer.Option(False, "--overlay", help="Also write the overlay PNG beside gaps.json."),
     overlay_path: Path = typer.Option(None, "--overlay-path", help="Where to write the overlay (implies --overlay)."),
+    recesses: bool = typer.Option(False, "--recesses", help="Also report containers' interiors (a raised rim "
+                                  "around a lower floor, e.g. a bin) with their volumes (0.1-1 s more)."),
     rerun: Path = typer.Option(None, "--rerun", help="Write a rerun recording (.rrd) here (docs/rerun.md)."),
     rerun_spawn: bool = typer.Option(False, "--rerun-spawn", help="Open the recording in a rerun viewer, when one "
                                      "can be started."),
 ) -> None:
-    """Gaps (recesses) in a depth frame or point cloud: centres, bounds and volumes."""
+    """Gaps (openings) in a depth frame or point cloud: centres, bounds and volumes; optionally recesses."""
     from cellsight.cells.disassembly.gaps import detect_gaps
     from cellsight.core.frame import load_frame
     from cellsight.io.rerun import log_gaps, require_rerun, write_recording
@@ -58,6 +60,10 @@ def gaps(
         check_outputs({"gaps JSON": out, "overlay": overlay_path, "recording": rerun}, [source])
     require_rerun(rerun, rerun_spawn)
     cfg = _gap_config(clusterer, threshold, volume, roi)
+    if recesses:
+        from dataclasses import replace
+
+        cfg = replace(cfg, recesses=True)
     frame = pts = None
     if source.suffix.lower() in (".ply", ".pcd", ".xyz", ".pts"):
         pts = read_cloud(source)
@@ -66,11 +72,7 @@ def gaps(
         frame = load_frame(source)
         res = detect_gaps(frame, config=cfg)
     T = frame.T_world_camera if frame is not None else None
-    doc = {"status": "ok", "gaps": res.gaps.to_json(T),
-           "surface_height_m": round(res.surface_height_m, 6),
-           "support_plane": {"normal_camera": [round(float(x), 6) for x in res.plane_normal],
-                             "offset_m": round(float(res.plane_d), 6)},
-           "timing_ms": res.timing_ms}
+    doc = res.to_json(T)
     write_json(doc, out)
     if overlay or overlay_path is not None:
         if frame is None:

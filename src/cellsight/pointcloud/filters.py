@@ -1,4 +1,4 @@
-"""Point-cloud filters: passthrough boxes, voxel grids and statistical outlier removal (Open3D)."""
+"""Point-cloud filters: passthrough boxes, voxel grids and statistical outlier removal (Open3D's statistic)."""
 
 from __future__ import annotations
 
@@ -34,18 +34,25 @@ def voxel_index(points: np.ndarray, size: float) -> tuple[np.ndarray, np.ndarray
 
 
 def statistical_inliers(points: np.ndarray, neighbors: int = 16, std_ratio: float = 2.5) -> np.ndarray:
-    """(N,) bool: Open3D's statistical outlier removal (mean distance to ``neighbors`` nearest points within
-    ``std_ratio`` standard deviations of the global mean)."""
-    import open3d as o3d
+    """(N,) bool: statistical outlier removal, the statistic of Open3D's ``remove_statistical_outlier``: a point is
+    kept when the mean distance to its ``neighbors`` nearest points (itself included, as Open3D's kNN returns it)
+    is above 0 and below the mean of those distances plus ``std_ratio`` standard deviations (Bessel-corrected).
 
-    keep = np.zeros(len(points), bool)
-    if len(points) <= neighbors:
+    SciPy's C++ k-d tree (two threads), not Open3D: the same answer without Open3D's import (seconds on the first
+    call of a process; tests/pointcloud checks the two agree)."""
+    from scipy.spatial import cKDTree
+
+    p = np.asarray(points, np.float64)
+    keep = np.zeros(len(p), bool)
+    if len(p) <= neighbors:
         keep[:] = True
         return keep
-    pc = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.asarray(points, np.float64)))
-    _, idx = pc.remove_statistical_outlier(nb_neighbors=neighbors, std_ratio=std_ratio)
-    keep[np.asarray(idx, np.int64)] = True
-    return keep
+    dist, _ = cKDTree(p).query(p, k=neighbors, workers=2)
+    avg = dist.reshape(len(p), -1).mean(1)
+    pos = avg > 0  # Open3D leaves points with a zero mean out of the sums, but not out of the count
+    mean = avg[pos].sum() / len(p)
+    std = np.sqrt(np.sum((avg[pos] - mean) ** 2) / (len(p) - 1))
+    return pos & (avg < mean + std_ratio * std)
 
 
 def read_cloud(path: str | Path) -> np.ndarray:

@@ -17,15 +17,16 @@ What we change (each measured by ``cellsight bench disassembly-gaps``, both swit
 
 from __future__ import annotations
 
+import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cv2
 import numpy as np
 from scipy import ndimage
 from scipy.spatial import ConvexHull, QhullError
 
-from cellsight.cells.disassembly.results import Gap, GapResult, Gaps
+from cellsight.cells.disassembly.results import Gap, GapResult, Gaps, Recess
 from cellsight.core.camera import CameraIntrinsics
 from cellsight.core.errors import NoDataError, UsageError
 from cellsight.core.frame import RGBDFrame
@@ -49,6 +50,12 @@ class GapConfig:
     support_below_m: float = 0.010
     support_min_share: float = 0.05
     voxel_m: float = 0.001               # voxel grid for outlier removal and clustering
+    #: Bounded cost. A frame with more valid pixels than ``max_points`` (1024 x 768) is read at the smallest integer
+    #: pixel stride that brings it under, its gaps' masks mapped back to every pixel. A region of interest with more
+    #: ``voxel_m`` voxels than ``max_voxels`` gets larger voxels (eps_m scaled alike) so that it has about that many:
+    #: our 1024 x 768 drives have 40-41 k, so they keep the 1 mm grid; a 0.5 m bin at 1 mm has 150 k.
+    max_points: int = 1024 * 768
+    max_voxels: int = 60_000
     outlier_neighbors: int = 16          # statistical outlier removal (Open3D)
     outlier_std_ratio: float = 2.5
     threshold: str = "surface"           # "surface" (ours) or "otsu" (paper)
@@ -61,6 +68,10 @@ class GapConfig:
     volume: str = "footprint"            # "footprint" (ours) or "hull" (paper: convex hull + volume correction)
     raster_m: float = 0.0005             # footprint raster cell
     min_volume_cm3: float = 0.2          # paper's small-volume filter
+    recesses: bool = False               # also report containers' interiors (``find_recesses``; opt-in: 0.1-0.3 s)
+    recess_cell_m: float = 0.002         # height-map cell for recesses (at least 2 pixel footprints)
+    recess_min_depth_m: float = 0.005    # a recess's rim stands at least this far above its floor
+    recess_min_volume_cm3: float = 1.0   # and it holds at least this much
 
     def __post_init__(self) -> None:
         for name, v, ok in (("cluster space", self.cluster_space, ("plane", "3d")),
@@ -355,13 +366,18 @@ def object_roi(points: np.ndarray, heights: np.ndarray, normal: np.ndarray, vali
 
 
 def remove_outliers(points: np.ndarray, idx: np.ndarray, config: GapConfig
-                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Statistical outlier removal on the voxel centroids of ``points[idx]`` (one vote per voxel keeps Open3D's
-    kNN cheap), mapped back to the points. Returns (kept indices into ``points``, their voxel (n,), voxel
-    centroids (V, 3), kept voxels (V,) bool)."""
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, GapConfig]:
+    """Statistical outlier removal on the voxel centroids of ``points[idx]`` (one vote per voxel keeps the kNN
+    cheap), mapped back to the points. Beyond ``max_voxels`` voxels the voxel grows to bring them to about that
+    many. Returns (kept indices into ``points``, their voxel (n,), voxel centroids (V, 3), kept voxels (V,) bool,
+    ``config`` with the voxel used and ``eps_m`` scaled by as much)."""
     cent, inv = voxel_index(points[idx], config.voxel_m)
+    if len(cent) > config.max_voxels:
+        scale = math.sqrt(len(cent) / config.max_voxels)  # voxels of a surface fall with the voxel's area
+        config = replace(config, voxel_m=config.voxel_m * scale, eps_m=config.eps_m * scale)
+        cent, inv = voxel_index(points[idx], config.voxel_m)
     keep_vox = statistical_inliers(cent, config.outlier_neighbors, config.outlier_std_ratio)
-    return idx[keep_vox[inv]], inv[keep_vox[inv]], cent, keep_vox
+    return idx[keep_vox[inv]], inv[keep_vox[inv]], cent, keep_vox, config
 
 
 def surface_and_threshold(h: np.ndarray, ab: np.ndarray, config: GapConfig) -> tuple[float, float]:
@@ -427,6 +443,44 @@ class Openings:
     labels: np.ndarray
     margin_m: float
     K: CameraIntrinsics
+    #: (R,) per region label: an upper bound of the raster area (m^2) its opening can take, grown edge included;
+    #: None until ``bound_openings`` has run.
+    area_bound_m2: np.ndarray | None = None
+
+    def volume_bound_cm3(self, regions: np.ndarray, depth_m: float) -> float:
+        """An upper bound of the footprint volume of a gap seen through ``regions`` whose floor lies at most
+        ``depth_m`` below the surface (inf without bounds): no raster needed to drop a small cluster."""
+        if self.area_bound_m2 is None:
+            return math.inf
+        regions = regions[(regions > 0) & (regions < len(self.area_bound_m2))]
+        return float(self.area_bound_m2[regions].sum()) * max(depth_m, 0.0) * 1e6
+
+
+def bound_openings(op: Openings, normal: np.ndarray, d: float, surface: float, cell: float) -> Openings:
+    """``op`` with ``area_bound_m2``: per opening pixel, its footprint on the surface-level plane (the image square
+    through the camera: a parallelogram of sides |dp/du|, |dp/dv|) dilated by a raster cell's half diagonal (a cell
+    counts when its centre falls in it), plus the far-edge growth of ``_grow_far_edge`` (at most ``margin_m`` x the
+    horizontal over vertical distance to the camera, plus a cell, times the pixel's width), summed per region."""
+    v, u = np.nonzero(op.labels)
+    n_reg = int(op.labels.max()) + 1
+    if len(v) == 0:
+        return replace(op, area_bound_m2=np.zeros(n_reg))
+    K = op.K
+    r = np.stack([(u - K.cx) / K.fx, (v - K.cy) / K.fy, np.ones(len(u))], 1)
+    nr = r @ normal
+    c = surface - d  # the surface plane: n . p = c
+    with np.errstate(divide="ignore", invalid="ignore"):
+        p = (c / nr)[:, None] * r
+        side = [np.linalg.norm(c * (e[None] * nr[:, None] - r * (normal @ e)) / (nr**2)[:, None], axis=1) / f
+                for e, f in ((np.array([1.0, 0.0, 0.0]), K.fx), (np.array([0.0, 1.0, 0.0]), K.fy))]
+    L1, L2 = side
+    hr = cell / math.sqrt(2)
+    area = L1 * L2 + 2 * (L1 + L2) * hr + math.pi * hr * hr
+    horiz = np.linalg.norm(p - np.outer(p @ normal, normal), axis=1)
+    grow = op.margin_m * horiz / max(abs(d - surface), 1e-6) + 2 * cell
+    per_px = 1.1 * area + grow * (L1 + L2 + cell)  # 10 %: the footprint is a perspective quad, not a parallelogram
+    per_px = np.where(np.isfinite(per_px), per_px, np.inf)
+    return replace(op, area_bound_m2=np.bincount(op.labels[v, u], weights=per_px, minlength=n_reg))
 
 
 def below_surface(heights: np.ndarray, valid: np.ndarray, roi: np.ndarray, h_rest: np.ndarray, surface: float,
@@ -451,9 +505,12 @@ def measure_gap(P: np.ndarray, normal: np.ndarray, d: float, surface: float, con
     lifted to it)."""
     mask = opening = None
     if openings is not None and pix is not None:
+        regions = np.unique(openings.labels[pix[:, 0], pix[:, 1]])
+        if config.volume == "footprint" and openings.volume_bound_cm3(
+                regions, surface - float((P @ normal).min() + d)) < config.min_volume_cm3:
+            return None  # cannot reach the volume floor: not worth a raster
         mask = np.zeros(openings.labels.shape, bool)
         mask[pix[:, 0], pix[:, 1]] = True
-        regions = np.unique(openings.labels[pix[:, 0], pix[:, 1]])
         if config.volume == "footprint":
             opening = np.isin(openings.labels, regions[regions > 0])
     if config.volume == "hull":
@@ -507,8 +564,22 @@ class _Laps:
 
 def detect_gaps(frame: RGBDFrame | None = None, points: np.ndarray | None = None,
                 config: GapConfig | None = None) -> GapResult:
-    """Gaps in an organised depth frame (``frame``) or an unorganised camera-frame cloud (``points`` (N, 3) m)."""
+    """Gaps (and, with ``config.recesses``, containers' interiors) in an organised depth frame (``frame``) or an
+    unorganised camera-frame cloud (``points`` (N, 3) m). A frame with more than ``config.max_points`` valid
+    pixels is read at a pixel stride (``decimate_frame``); masks come back at its full size."""
     config = config or GapConfig()
+    if frame is not None and frame.depth_m is not None:
+        small, k = decimate_frame(frame, config.max_points)
+        if k > 1:
+            res = _detect_gaps(small, None, config)
+            valid = np.isfinite(frame.depth_m)
+            res.gaps = upsample_gaps(res.gaps, k, valid)
+            res.recesses = [replace(r, mask=upsample_mask(r.mask, k, valid)) for r in res.recesses]
+            return res
+    return _detect_gaps(frame, points, config)
+
+
+def _detect_gaps(frame: RGBDFrame | None, points: np.ndarray | None, config: GapConfig) -> GapResult:
     laps = _Laps()
     pts, valid, sample = gap_cloud(frame, points)
     normal, d = support_plane(sample, config)
@@ -519,7 +590,7 @@ def detect_gaps(frame: RGBDFrame | None = None, points: np.ndarray | None = None
     if len(idx) < 10:
         raise NoDataError("nothing in the region of interest (no object above the support plane)")
     laps.lap("roi")
-    idx, inv, cent, keep_vox = remove_outliers(pts, idx, config)
+    idx, inv, cent, keep_vox, config = remove_outliers(pts, idx, config)
     laps.lap("outliers")
     h = heights[idx]
     ab = pts[idx] @ plane_axes(normal).T  # plane coordinates of the kept points (rim band, top footprint)
@@ -533,8 +604,213 @@ def detect_gaps(frame: RGBDFrame | None = None, points: np.ndarray | None = None
     pix = openings = None
     if frame is not None and valid is not None:
         openings = below_surface(heights, valid, roi, h[~low], surface, frame.intrinsics)
+        openings = bound_openings(openings, normal, d, surface, config.raster_m)
         pix = np.argwhere(valid)[idx]  # (n, 2) v, u
         labels = merge_by_opening(labels, openings.labels[pix[:, 0], pix[:, 1]])
     gaps = measure_gaps(pts[idx], labels, normal, d, surface, config, pix, openings)
     laps.lap("volumes")
-    return GapResult(gaps, surface, thr, normal, d, int(len(idx)), laps.done())
+    recesses: list[Recess] = []
+    if config.recesses:
+        recesses = find_recesses(pts, heights, normal, d, config, valid, None if frame is None else frame.intrinsics)
+        laps.lap("recesses")
+    return GapResult(gaps, surface, thr, normal, d, int(len(idx)), laps.done(), recesses)
+
+
+# --- bounded cost: pixel stride -----------------------------------------------------------------------------------
+
+def decimate_frame(frame: RGBDFrame, max_points: int) -> tuple[RGBDFrame, int]:
+    """(frame, 1) when it has at most ``max_points`` valid pixels, else (every k-th pixel in both directions with
+    the intrinsics of that grid, k): the smallest stride that brings it under. Pixel (u, v) of the result is pixel
+    (k u, k v) of ``frame``, the same 3-D point."""
+    n = int(np.isfinite(frame.depth_m).sum()) if frame.depth_m is not None else 0
+    k = max(1, math.ceil(math.sqrt(n / max(max_points, 1))))
+    if k == 1:
+        return frame, 1
+    K = frame.intrinsics
+    Kd = CameraIntrinsics(math.ceil(K.width / k), math.ceil(K.height / k), K.fx / k, K.fy / k, K.cx / k, K.cy / k,
+                          K.distortion)
+    depth = np.ascontiguousarray(frame.depth_m[::k, ::k])
+    return RGBDFrame(Kd, None, depth, frame.T_world_camera, dict(frame.meta), frame.depth_scale), k
+
+
+def upsample_gaps(gaps: Gaps, k: int, valid: np.ndarray) -> Gaps:
+    """``gaps`` found on a stride-``k`` grid with their masks on the full grid: each pixel stands for its k x k
+    block, kept where ``valid`` (H, W); ``n_points`` counts those pixels."""
+    recs = []
+    for g in gaps:
+        m = upsample_mask(g.mask, k, valid)
+        recs.append(replace(g, mask=m, n_points=int(0 if m is None else m.sum())))
+    return Gaps.from_records(recs, valid.shape)
+
+
+def upsample_mask(mask: np.ndarray | None, k: int, valid: np.ndarray) -> np.ndarray | None:
+    """A stride-``k`` mask on the full (H, W) grid of ``valid``: each pixel stands for its k x k block."""
+    if mask is None:
+        return None
+    H, W = valid.shape
+    return np.repeat(np.repeat(mask, k, 0), k, 1)[:H, :W] & valid
+
+
+# --- recesses -----------------------------------------------------------------------------------------------------
+
+def height_raster(ab: np.ndarray, h: np.ndarray, cell: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The top surface seen along the support normal: (top (A, B) float64, the highest height per cell, NaN where
+    no point falls, with a 2-cell empty pad; its origin ``lo`` (2,) in plane coordinates; each point's cell (N, 2))."""
+    lo = ab.min(0) - 2 * cell
+    cells = np.floor((ab - lo) / cell).astype(np.int64)
+    shape = cells.max(0) + 3
+    top = np.full(int(shape[0] * shape[1]), -np.inf)
+    np.maximum.at(top, cells[:, 0] * shape[1] + cells[:, 1], h)
+    top = top.reshape(int(shape[0]), int(shape[1]))
+    top[np.isinf(top)] = np.nan
+    return top, lo, cells
+
+
+def fill_level(top: np.ndarray) -> np.ndarray:
+    """(A, B) the level water poured on ``top`` (no NaN) would stand at, drained over the raster's border: for
+    each cell the lowest, over paths to the border (4-connected), of the highest cell on the path. Exact: the
+    minimax path runs along a minimum spanning tree (SciPy), whose maxima pointer jumping gathers."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import breadth_first_order, minimum_spanning_tree
+
+    A, B = top.shape
+    idx = np.arange(A * B).reshape(A, B)
+    w = top - top.min() + 1.0  # the MST drops zero weights
+    edges = [(idx[:, :-1], idx[:, 1:], np.maximum(w[:, :-1], w[:, 1:])),
+             (idx[:-1], idx[1:], np.maximum(w[:-1], w[1:]))]
+    border = np.zeros((A, B), bool)
+    border[[0, -1]] = border[:, [0, -1]] = True
+    root = A * B  # a virtual node outside the raster, joined to every border cell
+    edges.append((idx[border], np.full(border.sum(), root), w[border]))
+    i, j, ww = (np.concatenate([e[k].ravel() for e in edges]) for k in range(3))
+    mst = minimum_spanning_tree(coo_matrix((ww, (i, j)), shape=(root + 1, root + 1)))
+    mst = mst + mst.T
+    order, pred = breadth_first_order(mst, root, directed=False)
+    up = np.where(pred < 0, root, pred)
+    level = np.zeros(root + 1)
+    level[order[1:]] = np.asarray(mst[order[1:], up[order[1:]]]).ravel()  # the edge to the parent
+    level[root] = 0.0
+    anc = up.copy()
+    for _ in range(int(np.ceil(np.log2(root + 2))) + 1):
+        level = np.maximum(level, level[anc])
+        anc = anc[anc]
+    return level[:-1].reshape(A, B) + top.min() - 1.0
+
+
+def recess_cell(points: np.ndarray, K: CameraIntrinsics | None, config: GapConfig) -> float:
+    """The recess height map's cell: ``recess_cell_m``, or two pixel footprints at the median range when larger
+    (no empty cells between the pixels of a plain surface)."""
+    if K is None or len(points) == 0:
+        return config.recess_cell_m
+    return max(config.recess_cell_m, 2 * float(np.median(points[:, 2])) / min(K.fx, K.fy))
+
+
+def closed_top(top: np.ndarray) -> np.ndarray:
+    """``top`` with each cell no point fell in given the height of the nearest cell seen (SciPy's distance
+    transform), as the footprint volume fills unseen floor: a wall that leaves the view or a shadow does not
+    become a hole the water drains through, nor a wall of its own."""
+    unseen = np.isnan(top)
+    if not unseen.any() or unseen.all():
+        return np.nan_to_num(top, nan=0.0)
+    _, (ia, ib) = ndimage.distance_transform_edt(unseen, return_indices=True)
+    return top[ia, ib]
+
+
+def recess_floor(pts: np.ndarray, h: np.ndarray, config: GapConfig) -> tuple[np.ndarray, float] | None:
+    """The floor plane (n toward the camera, d) of a recess from its points ``pts`` (M, 3) with support heights
+    ``h``: RANSAC on those within 3 mm of its lowest level (2nd percentile), the support plane's own test; None
+    with fewer than 10 such points."""
+    low = pts[h <= np.percentile(h, 2) + 0.003]
+    if len(low) < 10:
+        return None
+    plane = fit_plane(low, threshold=config.plane_threshold_m, iterations=300, max_points=15000)
+    return plane.normal, float(plane.d)
+
+
+def recess_sample(valid: np.ndarray | None, n: int, cell: float, footprint: float) -> np.ndarray:
+    """Indices of the points the recess height map is built from: every k-th pixel in both directions, k the
+    most that leaves two pixels per cell (all points of a bare cloud)."""
+    k = max(1, int(cell / (2 * footprint))) if valid is not None and footprint > 0 else 1
+    if k == 1:
+        return np.arange(n)
+    grid = np.zeros(valid.shape, bool)
+    grid[::k, ::k] = True
+    return np.flatnonzero(grid[valid])
+
+
+def find_recesses(pts: np.ndarray, heights: np.ndarray, normal: np.ndarray, d: float, config: GapConfig,
+                  valid: np.ndarray | None = None, K: CameraIntrinsics | None = None) -> list[Recess]:
+    """Containers' interiors in a cloud ``pts`` (N, 3) camera frame with support heights ``heights`` (N,): the
+    basins of the top surface seen along the support normal (``fill_level``: where water would stand), at least
+    ``recess_min_depth_m`` deep. Each basin's outline is its convex hull within the cells the water cannot leave
+    below the basin's level (objects standing in it and leaning on its rim are inside), its rim the level, its
+    floor a plane fitted to its lowest points. ``valid`` (H, W): the pixels of ``pts``, for the masks."""
+    if len(pts) < 10:
+        return []
+    ax = plane_axes(normal)
+    cell = recess_cell(pts, K, config)
+    fp = 0.0 if K is None else float(np.median(pts[::97, 2])) / min(K.fx, K.fy)
+    sub = recess_sample(valid, len(pts), cell, fp)
+    P, hs = pts[sub], heights[sub]
+    top, lo, cells = height_raster(P @ ax.T, hs, cell)
+    top_c = closed_top(top)
+    level = fill_level(top_c)
+    n_comp, comp = cv2.connectedComponents((level - top_c > config.recess_min_depth_m).astype(np.uint8), 8)
+    flat_cell = cells[:, 0] * top.shape[1] + cells[:, 1]
+    all_cells = None
+    out = []
+    min_cells = config.recess_min_volume_cm3 * 1e-6 / (cell * cell * max(float(np.ptp(top_c)), 1e-6))
+    for k, sl in enumerate(ndimage.find_objects(comp), start=1):
+        if sl is None:
+            continue
+        basin = comp[sl] == k
+        # No basin smaller than this can hold the minimum volume, however deep: skip it unmeasured.
+        if basin.sum() < max(min_cells, 10):
+            continue
+        lev = float(np.median(level[sl][basin]))
+        ij = np.argwhere(basin) + [sl[0].start, sl[1].start]
+        hull = np.zeros(top.shape[::-1], np.uint8)  # (x, y) = (a, b)
+        cv2.fillConvexPoly(hull, cv2.convexHull(ij.astype(np.int32)), 1)
+        outline = hull.T.astype(bool) & (level >= lev - 1e-9)
+        r = measure_recess(outline, lev, top_c, lo, cell, P, hs, flat_cell, normal, d, ax, config)
+        if r is None:
+            continue
+        if valid is not None:
+            if all_cells is None:  # every pixel's cell, for the masks
+                c = np.floor((pts @ ax.T - lo) / cell).astype(np.int64)
+                all_cells = np.clip(c[:, 0], 0, top.shape[0] - 1) * top.shape[1] + np.clip(c[:, 1], 0,
+                                                                                         top.shape[1] - 1)
+            mask = np.zeros(valid.shape, bool)
+            mask[valid] = outline.ravel()[all_cells]
+            r = replace(r, mask=mask)
+        out.append(r)
+    return sorted(out, key=lambda r: -r.volume_cm3)
+
+
+def measure_recess(outline: np.ndarray, lev: float, top: np.ndarray, lo: np.ndarray, cell: float, pts: np.ndarray,
+                   heights: np.ndarray, flat_cell: np.ndarray, normal: np.ndarray, d: float, ax: np.ndarray,
+                   config: GapConfig) -> Recess | None:
+    """One basin's ``Recess`` (None when shallower than ``recess_min_depth_m`` or smaller than
+    ``recess_min_volume_cm3``): ``outline`` (A, B) its cells, ``lev`` the water level (support heights)."""
+    inside = outline.ravel()[flat_cell]
+    if inside.sum() < 10:
+        return None
+    floor = recess_floor(pts[inside], heights[inside], config)
+    if floor is None:
+        return None
+    fn, fd = floor
+    ia, ib = np.nonzero(outline)
+    origin = -d * normal
+    base = origin + np.outer(lo[0] + (ia + 0.5) * cell, ax[0]) + np.outer(lo[1] + (ib + 0.5) * cell, ax[1])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        floor_h = -(base @ fn + fd) / float(fn @ normal)  # the floor plane along the support normal, per cell
+    rim = lev - float(np.median(floor_h))
+    vol = float(np.clip(lev - floor_h, 0, None).sum()) * cell * cell
+    free = float(np.clip(lev - np.maximum(top[ia, ib], floor_h), 0, None).sum()) * cell * cell
+    if rim < config.recess_min_depth_m or vol * 1e6 < config.recess_min_volume_cm3:
+        return None
+    contours, _ = cv2.findContours(outline.T.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_SIMPLE)
+    poly = cv2.approxPolyDP(max(contours, key=cv2.contourArea), 1.0, True).reshape(-1, 2)  # (a, b) cells
+    ring = (origin + np.outer(lo[0] + (poly[:, 0] + 0.5) * cell, ax[0])
+            + np.outer(lo[1] + (poly[:, 1] + 0.5) * cell, ax[1]) + lev * normal)
+    return Recess(ring, rim * 1000, fn, fd, vol * 1e6, free * 1e6, float(outline.sum()) * cell * cell * 1e6)

@@ -254,6 +254,49 @@ class GapResult:
     plane_d: float
     roi_points: int
     timing_ms: dict[str, float]
+    recesses: list[Recess] = field(default_factory=list)
+
+    def to_json(self, T_world_camera: np.ndarray | None = None) -> dict[str, Any]:
+        """gaps.json: status, gaps, surface height, support plane, recesses (largest first) and step timings."""
+        return {"status": "ok", "gaps": self.gaps.to_json(T_world_camera),
+                "surface_height_m": round(self.surface_height_m, 6),
+                "support_plane": {"normal_camera": _r(self.plane_normal, 6), "offset_m": round(float(self.plane_d), 6)},
+                "recesses": [r.to_json(T_world_camera) for r in self.recesses], "timing_ms": self.timing_ms}
+
+
+@dataclass
+class Recess:
+    """A container's interior: a raised rim enclosing a lower floor (a bin, a drive's cavity). ``outline_camera_m``
+    (K, 3) the outline at the rim's level, camera frame; ``rim_height_mm`` the rim's level above the floor;
+    ``floor_normal_camera`` (3,) / ``floor_offset_m`` the floor plane n . p + d = 0 (n toward the camera);
+    ``volume_cm3`` the space between the floor and the rim's level inside the outline (the empty container);
+    ``free_volume_cm3`` that space less what is seen occupied from above (an object's unseen underside counts as
+    occupied); ``area_mm2`` the outline's area; ``mask`` (H, W) bool its pixels (depth frames only)."""
+
+    outline_camera_m: np.ndarray
+    rim_height_mm: float
+    floor_normal_camera: np.ndarray
+    floor_offset_m: float
+    volume_cm3: float
+    free_volume_cm3: float
+    area_mm2: float
+    mask: np.ndarray | None = field(default=None, repr=False)
+
+    def to_json(self, T_world_camera: np.ndarray | None = None) -> dict[str, Any]:
+        d: dict[str, Any] = {
+            "volume_cm3": round(self.volume_cm3, 2), "free_volume_cm3": round(self.free_volume_cm3, 2),
+            "rim_height_mm": round(self.rim_height_mm, 2), "area_mm2": round(self.area_mm2, 1),
+            "floor_plane": {"normal_camera": _r(self.floor_normal_camera, 6),
+                            "offset_m": round(self.floor_offset_m, 6)},
+            "outline_camera_m": [_r(p, 5) for p in self.outline_camera_m],
+        }
+        if self.mask is not None:
+            ys, xs = np.nonzero(self.mask)
+            d["box_xyxy"] = [int(xs.min()), int(ys.min()), int(xs.max()) + 1, int(ys.max()) + 1] if len(xs) else None
+        if T_world_camera is not None:
+            R, t = T_world_camera[:3, :3], T_world_camera[:3, 3]
+            d["outline_world_m"] = [_r(R @ p + t, 5) for p in self.outline_camera_m]
+        return d
 
 
 # --- parts -------------------------------------------------------------------------------------------------------
