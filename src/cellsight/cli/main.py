@@ -91,6 +91,9 @@ def _register() -> None:
     from cellsight.cli import baseline  # optional YOLO11n-seg baseline (its own venv)
 
     baseline.register_bench(bench.app)
+    from cellsight.cli import bench_all  # `bench all --quick`: every quick benchmark, one headline table
+
+    bench_all.register(bench.app, lambda argv: main(argv))  # each benchmark through this module's entry, in-process
     app.add_typer(bench.app, name="bench")
     app.add_typer(train.app, name="train")
     from cellsight.cli import collect  # hardware: collect ..., record
