@@ -169,3 +169,61 @@ def test_clipped_fraction_counts_pixels_with_any_channel_at_the_limit():
     mask[:2] = True
     assert clipped_fraction(rgb, mask) == 0.25
     assert clipped_fraction(rgb, np.zeros((4, 4), bool)) == 0.0
+
+
+def _vectors(rgb: np.ndarray, geo=(15.2, 30.0, 2.4)) -> np.ndarray:
+    from cellsight.cells.tuberack.features import SCALE, colour_stats
+
+    return np.array([np.concatenate([colour_stats(r[:1].astype(np.float32)), colour_stats(r[1:].astype(np.float32)),
+                                     geo]) / SCALE for r in rgb], np.float32)
+
+
+def test_feature_colours_invert_colour_stats_and_gains_act_on_the_colour():
+    from cellsight.cells.tuberack.features import feature_colours, with_gain
+
+    rng = np.random.default_rng(0)
+    rgb = rng.uniform(0.02, 0.8, (6, 2, 3))
+    rgb[:, :, 1] = 0.9  # every region saturated enough (chroma > GREY_CHROMA) for its hue to survive
+    F = _vectors(rgb)
+    np.testing.assert_allclose(feature_colours(F), rgb, rtol=1e-4)
+    gain = np.array([1.4, 1.0, 0.7])
+    np.testing.assert_allclose(with_gain(F, gain), _vectors(rgb * gain), atol=2e-3)
+    np.testing.assert_array_equal(with_gain(F, gain)[:, 8:], F[:, 8:])  # the geometry does not change
+
+
+def test_log_chromaticity_of_a_gain_is_a_shift(monkeypatch):
+    from cellsight.cells.tuberack import features
+    from cellsight.cells.tuberack.features import CHANNEL_FLOOR, log_chromaticity
+
+    px = np.array([0.02, 0.26, 0.065])
+    lr, lg, lb = np.log(px + CHANNEL_FLOOR)
+    np.testing.assert_allclose(log_chromaticity(px), [lr - lg, lb - lg, (lr + lg + lb) / 3])
+    monkeypatch.setattr(features, "CHANNEL_FLOOR", 0.0)
+    g = np.log([1.3, 0.9, 0.6])
+    np.testing.assert_allclose(log_chromaticity(px * np.exp(g)) - log_chromaticity(px),
+                               [g[0] - g[1], g[2] - g[1], g.mean()], atol=1e-12)
+
+
+def test_register_features_removes_a_scans_cast():
+    from cellsight.cells.tuberack.features import register_features
+    from cellsight.recognize.register import RegisterConfig
+
+    on = RegisterConfig(enabled=True)
+
+    rng = np.random.default_rng(3)
+    # red, green, yellow
+    types = np.array([[[0.55, 0.015, 0.02]] * 2, [[0.02, 0.26, 0.065]] * 2, [[0.8, 0.67, 0.06]] * 2])
+    geo = [(15.6, 55.0, 0.2), (15.2, 31.0, 2.4), (18.0, 30.0, 0.2)]
+    P = np.concatenate([_vectors(types[i:i + 1], geo[i]) for i in range(3)])
+    pick = rng.integers(0, 3, 20)
+    cast = np.array([1.5, 1.0, 0.55]) * 0.8  # a warm lamp, a darker exposure
+    scan = np.concatenate([_vectors(types[i:i + 1] * cast, geo[i]) for i in pick])
+    off = np.linalg.norm(scan - P[pick], axis=1)
+    assert (off[pick != 0] > 13).all()  # unregistered, no green or yellow tube would match (the red moves least)
+    # Registered, every tube lies well within the match limit (13) of its type; not exactly on it, as the channel
+    # floor makes a red's dark channels respond less than a pure gain.
+    assert np.linalg.norm(register_features(scan, P, on) - P[pick], axis=1).max() < 5
+    one = scan[pick == 0]  # one type alone cannot pin a cast: unchanged
+    np.testing.assert_array_equal(register_features(one, P, on), one)
+    np.testing.assert_array_equal(register_features(scan, P[:0], on), scan)  # an empty library
+    np.testing.assert_array_equal(register_features(scan, P), scan)  # off by default

@@ -134,7 +134,8 @@ def tuberack_extraction(
 @app.command("tuberack-types")
 def tuberack_types(
     out: Path = typer.Option(Path("bench_out/tuberack-types"), "--out", help="Folder for summary.json."),
-    quick: bool = typer.Option(False, "--quick", help="1 repetition per cell instead of 2."),
+    quick: bool = typer.Option(False, "--quick", help="1 repetition of the cells 2x10, 3x20 and 4x30 only (the "
+                               "same racks as in the full run)."),
     reps: int = typer.Option(2, "--reps", min=1),
     seed: int = typer.Option(None, "--seed", min=0, help="Scene seed of the racks (default 930000, the recorded "
                              "benchmark; another seed draws other racks, lamps and cameras)."),
@@ -142,7 +143,7 @@ def tuberack_types(
                                    "balance, tone curve, rack colours outside the calibrated ranges) or both."),
 ) -> None:
     """Table III: matching and new-type accuracy with 2/3/4 known types x 10/20/30 tubes, look-alikes included."""
-    from cellsight.bench.tuberack_types import APPEARANCES, EVAL_SEED, run_appearances
+    from cellsight.bench.tuberack_types import APPEARANCES, CELLS, EVAL_SEED, QUICK_CELLS, run_appearances
     from cellsight.cli.common import progress
     from cellsight.core.errors import UsageError
 
@@ -150,7 +151,8 @@ def tuberack_types(
         raise UsageError(f"unknown appearance {appearance!r}; choose default, shifted or both")
     summary = _summary(out)
     looks = APPEARANCES if appearance == "both" else (appearance,)
-    s = run_appearances(looks, 1 if quick else reps, progress=progress, seed=EVAL_SEED if seed is None else seed)
+    s = run_appearances(looks, 1 if quick else reps, progress=progress, seed=EVAL_SEED if seed is None else seed,
+                        cells=QUICK_CELLS if quick else CELLS)
     write_json(s, summary)
     runs = s["appearances"]
     say("known types  tubes  " + "  ".join(f"{a + ' matching':>17s}  {a + ' new-type':>17s}" for a in runs)

@@ -43,6 +43,10 @@ class RenderConfig:
     read_noise: float = 0.0  # std in linear units [0, 1]
     shot_noise: float = 0.0  # variance per unit linear intensity
     gamma: float = 2.2
+    # The camera's fixed white balance (per-channel gains, applied with the exposure) and an S-shaped tone curve
+    # blended into the gamma curve (0 = pure gamma): the tube rack's "shifted" appearance sets both per scene.
+    white_balance: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    s_curve: float = 0.0
 
 
 @dataclass
@@ -307,6 +311,8 @@ def camera_model(linear: np.ndarray, config: RenderConfig, rng: np.random.Genera
     if config.wb_jitter > 0:
         wb = np.exp(rng.normal(0, config.wb_jitter, 3)).astype(np.float32)
         gain *= wb / wb[1]
+    if tuple(config.white_balance) != (1.0, 1.0, 1.0):
+        gain *= np.asarray(config.white_balance, np.float32)
     # The blur is linear and per channel, so it commutes with the gain, which the compiled pass applies.
     img = linear
     if config.blur_sigma_px > 0:
@@ -318,7 +324,8 @@ def camera_model(linear: np.ndarray, config: RenderConfig, rng: np.random.Genera
         noise = standard_normal(rng, flat.shape, workspace["n"] if workspace is not None else None)
     out = np.empty(flat.shape, np.uint8)
     _kernels.run(_kernels.expose, len(flat), flat, gain, np.float32(config.read_noise**2),
-                 np.float32(config.shot_noise), noise, np.float32(_GAMMA_LEVELS - 1), _gamma_lut(config.gamma), out)
+                 np.float32(config.shot_noise), noise, np.float32(_GAMMA_LEVELS - 1),
+                 _tone_lut(config.gamma, config.s_curve), out)
     return out.reshape(linear.shape)
 
 
@@ -330,3 +337,14 @@ def _gamma_lut(gamma: float) -> np.ndarray:
     """Linear [0, 1] quantised to 4096 levels -> 8-bit gamma-encoded value."""
     x = np.linspace(0.0, 1.0, _GAMMA_LEVELS)
     return (x ** (1.0 / gamma) * 255.0 + 0.5).astype(np.uint8)
+
+
+@lru_cache(maxsize=64)
+def _tone_lut(gamma: float, s_curve: float = 0.0) -> np.ndarray:
+    """``_gamma_lut`` with a smoothstep S-curve blended in: y = (1 - s) g + s (3 g^2 - 2 g^3), g the gamma-encoded
+    value in [0, 1] (s = 0: the gamma table itself)."""
+    if s_curve == 0.0:
+        return _gamma_lut(gamma)
+    g = np.linspace(0.0, 1.0, _GAMMA_LEVELS) ** (1.0 / gamma)
+    y = (1.0 - s_curve) * g + s_curve * (3.0 * g**2 - 2.0 * g**3)
+    return (y * 255.0 + 0.5).astype(np.uint8)

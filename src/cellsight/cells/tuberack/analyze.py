@@ -13,7 +13,14 @@ import numpy as np
 
 from cellsight.cells.tuberack.cap_result import Cap, Caps
 from cellsight.cells.tuberack.caps import CapConfig, extract_caps
-from cellsight.cells.tuberack.features import FEATURE_VERSION, cap_features, clipped_fraction, plate_colour, view_gains
+from cellsight.cells.tuberack.features import (
+    FEATURE_VERSION,
+    cap_features,
+    clipped_fraction,
+    plate_colour,
+    register_features,
+    view_gains,
+)
 from cellsight.cells.tuberack.occupancy import empty_result
 from cellsight.cells.tuberack.pipeline import estimate_occupancy
 from cellsight.core.errors import InputError
@@ -23,6 +30,7 @@ from cellsight.core.rack import RackModel
 from cellsight.core.transforms import invert
 from cellsight.recognize.library import Observation, TypeLibrary
 from cellsight.recognize.openset import OpenSetConfig, assign
+from cellsight.recognize.register import RegisterConfig
 
 
 @dataclass(frozen=True)
@@ -31,6 +39,9 @@ class AnalyzeConfig:
     caps: CapConfig = field(default_factory=CapConfig)
     views_per_slot: int = 3  # local views each cap is measured in (the least occluded, least clipped one is kept)
     openset: OpenSetConfig = field(default_factory=OpenSetConfig)
+    # The scan's colour cast against the library, removed before matching when enabled (``recognize.register``;
+    # off by default).
+    register: RegisterConfig = field(default_factory=RegisterConfig)
 
 
 def load_scan(path: str | os.PathLike[str]) -> tuple[RGBDFrame, list[tuple[str, RGBDFrame]]]:
@@ -125,9 +136,11 @@ def _record_types(library: TypeLibrary, keys: list[tuple[int, int]], F: np.ndarr
 
     def match(types: list[Any]) -> list[Observation]:
         known = [t for t in types if t.prototype.size == F.shape[1]]
-        j, groups = assign(F, np.array([t.prototype for t in known]).reshape(len(known), F.shape[1]),
-                           np.array([t.spread for t in known]), config.openset)
-        return [Observation(k[0], k[1], F[i], type_id=known[j[i]].id if j[i] >= 0 else None, group=int(groups[i]))
+        P = np.array([t.prototype for t in known]).reshape(len(known), F.shape[1])
+        # The scan's tubes are recorded in the library's colour frame, the cast they came with removed.
+        Fr = register_features(F, P, config.register)
+        j, groups = assign(Fr, P, np.array([t.spread for t in known]), config.openset)
+        return [Observation(k[0], k[1], Fr[i], type_id=known[j[i]].id if j[i] >= 0 else None, group=int(groups[i]))
                 for i, k in enumerate(keys)]
 
     if keys:

@@ -25,6 +25,14 @@ between scans (their lightness changes with the lamp), so known types came back 
 were guesses about twice the measured spread, and the hue, which separates the green look-alikes, was the most
 over-estimated (sigma 0.9 degrees, not 2), so the greens lay only ~9 "units" apart; they are ~20 apart now. And the
 per-view plate correction is applied at half strength (``view_gains``).
+
+Under other light (the tube-types benchmark's ``--appearance shifted``: lamps of 3300-5000 K or 8000-11000 K, other
+exposure, white balance and tone curve) a known type's hue moves between scans by more than the match limit. Before
+matching, ``register_features`` can remove the scan's colour cast against the library (off by default, see
+``recognize.register.RegisterConfig``): in ``registration_space`` (log
+chromaticity and log lightness, where a per-channel gain is one shift for every cap) ``recognize.register`` finds
+the shift that puts the scan's tubes on the library's prototypes, and the gain it stands for is applied to each
+cap's colour (``feature_colours`` inverts ``colour_stats``; ``with_gain``). The vector itself is unchanged.
 """
 
 from __future__ import annotations
@@ -38,6 +46,7 @@ from cellsight.core.frame import RGBDFrame
 from cellsight.core.geometry import transform_points
 from cellsight.core.rack import RackModel
 from cellsight.core.transforms import invert
+from cellsight.recognize.register import RegisterConfig, estimate_cast
 
 FEATURE_VERSION = "cap-v3"
 NAMES = ("hue_x_in", "hue_y_in", "chroma_in", "light_in", "hue_x_out", "hue_y_out", "chroma_out", "light_out",
@@ -174,3 +183,79 @@ def view_gains(plates: dict[str, np.ndarray | None], strength: float = 0.5) -> d
         return {k: None for k in plates}
     mean = np.exp(np.mean(np.log(np.stack(list(seen.values()))), axis=0))
     return {k: ((mean / seen[k]) ** strength).astype(np.float32) if k in seen else None for k in plates}
+
+
+#: The scan-to-library registration (``register_features``) works on the log chromaticity log(R / G), log(B / G)
+#: and log lightness (mean of the channel logs) of each region, where a gain per channel (the light's colour, the
+#: camera's white balance, exposure) adds the same vector to every cap. Its units: the within-scan spread of known
+#: types' caps on the calibration scans of seed 940 000 under the shifted appearance (RMS about the type's mean in
+#: the same scan: red 0.49 / 0.15 / 0.41, heparin green 0.36 / 0.18 / 0.45, urine yellow 0.06 / 0.16 / 0.25;
+#: pooled ~0.33 / 0.16 / 0.38), rounded down; the geometry keeps ``SCALE``'s units, so a tube only votes for
+#: prototypes of its own size. Chosen once, not searched.
+REGISTER_SCALE = np.array([0.3, 0.15, 0.3], np.float32)
+#: Linear value added to each channel before its log (~8-bit sRGB 12): a red cap's green and blue are ~0.01.
+CHANNEL_FLOOR = 0.004
+#: (3, 9): a cast (a, b, c) in log(R / G), log(B / G), log lightness moves a registration-space vector by
+#: (a, b, c) @ CAST_BASIS (both regions alike, the geometry not).
+CAST_BASIS = np.zeros((3, 9), np.float32)
+CAST_BASIS[[0, 1, 2], [0, 1, 2]] = CAST_BASIS[[0, 1, 2], [3, 4, 5]] = 1.0 / REGISTER_SCALE
+
+
+def feature_colours(F: np.ndarray) -> np.ndarray:
+    """(N, 2, 3) linear RGB of the inner and outer region recovered from scaled feature vectors F (N, len(NAMES)):
+    the inverse of ``colour_stats`` (exact where a region's chroma is >= FULL_CHROMA; below GREY_CHROMA the hue
+    is lost and taken as 0)."""
+    F = np.asarray(F, np.float64).reshape(-1, len(NAMES)) * SCALE
+    out = np.zeros((len(F), 2, 3))
+    for r in range(2):
+        hx, hy, chroma, light = (F[:, 4 * r + k] for k in range(4))
+        h = np.mod(np.degrees(np.arctan2(hy, hx)), 360.0)
+        c = np.clip(chroma, 0.0, 1.0)
+        # HSV -> RGB with S = chroma, V = 1, then scaled to the channel mean exp(light)
+        k = np.mod(np.array([5.0, 3.0, 1.0])[None] + h[:, None] / 60.0, 6.0)
+        rgb = 1.0 - c[:, None] * np.clip(np.minimum(k, 4.0 - k), 0.0, 1.0)
+        out[:, r] = rgb * (np.exp(light) / rgb.mean(axis=1))[:, None]
+    return out
+
+
+def log_chromaticity(rgb: np.ndarray) -> np.ndarray:
+    """(..., 3) log(R / G), log(B / G) and the mean of the three logs of linear RGB (..., 3), each channel +
+    ``CHANNEL_FLOOR``. A per-channel gain g adds (log gR / gG, log gB / gG, mean log g) where the channels are well
+    above the floor."""
+    lg = np.log(np.clip(np.asarray(rgb, np.float64), 0.0, None) + CHANNEL_FLOOR)
+    return np.stack([lg[..., 0] - lg[..., 1], lg[..., 2] - lg[..., 1], lg.mean(axis=-1)], axis=-1)
+
+
+def registration_space(F: np.ndarray) -> np.ndarray:
+    """(N, 9) scaled feature vectors F (N, len(NAMES)) in the registration space: the log chromaticity and lightness
+    of both regions in ``REGISTER_SCALE`` units, then diameter, height and relief in ``SCALE`` units."""
+    F = np.asarray(F, np.float64).reshape(-1, len(NAMES))
+    lc = log_chromaticity(feature_colours(F)) / REGISTER_SCALE
+    return np.concatenate([lc.reshape(len(F), 6), F[:, 8:]], axis=1)
+
+
+def with_gain(F: np.ndarray, gain: np.ndarray) -> np.ndarray:
+    """Scaled feature vectors F (N, len(NAMES)) as if each cap's linear colour had been multiplied by ``gain`` (3,)
+    (float32; the geometry unchanged)."""
+    F = np.asarray(F, np.float32).reshape(-1, len(NAMES))
+    out = F.copy()
+    for i, rgb in enumerate(feature_colours(F) * np.asarray(gain, np.float64)):
+        out[i, :8] = np.concatenate([colour_stats(rgb[:1].astype(np.float32)), colour_stats(rgb[1:].astype(np.float32))]
+                                    ) / SCALE[:8]
+    return out
+
+
+def register_features(F: np.ndarray, prototypes: np.ndarray, config: RegisterConfig = RegisterConfig()) -> np.ndarray:
+    """The scan's features F (N, len(NAMES)) with its colour cast against the library's ``prototypes`` (M,
+    len(NAMES)) removed (``recognize.register.estimate_cast`` in ``registration_space``), as float32; F itself
+    when no cast can be estimated (an empty library, one known type, a scan without known types)."""
+    F = np.asarray(F, np.float32).reshape(-1, len(NAMES))
+    if not config.enabled:
+        return F
+    P = np.asarray(prototypes, np.float32).reshape(-1, len(NAMES))
+    c = estimate_cast(registration_space(F), registration_space(P), CAST_BASIS, config)
+    if not c.any():
+        return F
+    a, b, light = c
+    lg = light - (a + b) / 3.0  # the green gain's log: the mean of the three logs moves by ``light``
+    return with_gain(F, np.exp([a + lg, lg, b + lg]))

@@ -35,6 +35,7 @@ from typing import Any
 
 import numpy as np
 
+from cellsight.sim.appearance import kelvin_rgb  # the black-body fit shared with the tube-rack looks
 from cellsight.sim.render import RenderConfig
 from cellsight.sim.scene import Light, Material, Scene
 from cellsight.sim.scenes import hdd_textures as tx
@@ -102,31 +103,6 @@ class Look:
                 "exposure": round(self.exposure, 4), "white_balance": [round(v, 4) for v in self.white_balance],
                 "gamma": round(self.gamma, 3), "s_curve": round(self.s_curve, 3), "vignette": round(self.vignette, 3),
                 "jpeg_quality": self.jpeg_quality}
-
-
-def kelvin_rgb(kelvin: float) -> np.ndarray:
-    """(3,) linear sRGB colour of a black body at ``kelvin`` relative to 6504 K, mean 1 (Kim et al.'s cubic fit of
-    the Planckian locus in CIE xy; the same fit as ``sim/appearance.py``'s tube-rack looks)."""
-    def xy(t: float) -> tuple[float, float]:
-        t = float(np.clip(t, 1667.0, 25000.0))
-        x = (-0.2661239e9 / t**3 - 0.2343589e6 / t**2 + 0.8776956e3 / t + 0.179910 if t <= 4000 else
-             -3.0258469e9 / t**3 + 2.1070379e6 / t**2 + 0.2226347e3 / t + 0.240390)
-        if t <= 2222:
-            y = -1.1063814 * x**3 - 1.34811020 * x**2 + 2.18555832 * x - 0.20219683
-        elif t <= 4000:
-            y = -0.9549476 * x**3 - 1.37418593 * x**2 + 2.09137015 * x - 0.16748867
-        else:
-            y = 3.0817580 * x**3 - 5.87338670 * x**2 + 3.75112997 * x - 0.37001483
-        return x, y
-
-    m = np.array([[3.2406, -1.5372, -0.4986], [-0.9689, 1.8758, 0.0415], [0.0557, -0.2040, 1.0570]])
-
-    def rgb(t: float) -> np.ndarray:
-        x, y = xy(t)
-        return m @ np.array([x / y, 1.0, (1.0 - x - y) / y])
-
-    c = rgb(kelvin) / rgb(6504.0)
-    return c / c.mean()
 
 
 def _pick(rng: np.random.Generator, ranges: Ranges) -> float:

@@ -21,6 +21,7 @@ from cellsight.core.geometry import project_points
 from cellsight.core.rack import RackModel
 from cellsight.core.transforms import invert, make_transform
 from cellsight.sim import primitives as prim
+from cellsight.sim.appearance import APPEARANCES, DrawnAppearance, draw_appearance
 from cellsight.sim.render import RenderConfig
 from cellsight.sim.scene import Body, Light, Material, Scene, View
 from cellsight.sim.scenes.tube_types import TubeType, get_types
@@ -30,7 +31,7 @@ CLASSES = {0: "background", 1: "table", 2: "rack", 3: "tube", 4: "cap"}
 CLASS_ID = {v: k for k, v in CLASSES.items()}
 TABLE_ID, RACK_ID = 1, 2
 # Random streams (see module docstring).
-_SCENE, _GLOBAL_VIEW, _LOCAL_VIEW, _SENSOR, _EXPOSURE = 0, 1, 2, 3, 4
+_SCENE, _GLOBAL_VIEW, _LOCAL_VIEW, _SENSOR, _EXPOSURE, _APPEARANCE = 0, 1, 2, 3, 4, 5
 
 RACK_COLORS = {
     "white": (236, 236, 232), "grey": (150, 152, 158), "blue": (54, 88, 168), "green": (64, 146, 92),
@@ -75,6 +76,9 @@ class TubeRackConfig:
     white_level: tuple[float, float] | None = (0.75, 0.95)
     render: RenderConfig = field(default_factory=lambda: RenderConfig(
         exposure_jitter=0.12, wb_jitter=0.03, blur_sigma_px=0.6, read_noise=0.004, shot_noise=0.0006))
+    # "default", or "shifted": light colour, direction and level, exposure, white balance, tone curve and rack
+    # colours outside the default ranges (``cellsight.sim.appearance``); the geometry and ground truth stay the same.
+    appearance: str = "default"
 
 
 @dataclass
@@ -316,10 +320,38 @@ def _set_exposure(scene: Scene, p_world: np.ndarray, white: float) -> None:
     scene.ambient = tuple(a * k for a in scene.ambient)
 
 
+def _add_lights(scene: Scene, rng: np.random.Generator, look: DrawnAppearance | None) -> None:
+    """A ceiling lamp somewhere above, sometimes a second oblique light, a tinted ambient term (drawn from ``rng``
+    in this order whatever ``look``); ``look`` (a shifted appearance) then sets their colours, the lamp's position
+    (same intensity at the rack) and the ambient."""
+    lamp = np.array([rng.uniform(-0.5, 0.5), rng.uniform(-0.5, 0.5), rng.uniform(0.9, 1.5)])
+    k_lamp = float(rng.uniform(0.55, 0.9))
+    if look is not None:
+        lamp = np.array(look.lamp_xyz_m)
+    scene.lights.append(Light("point", tuple(lamp), intensity=float(k_lamp * lamp @ lamp),
+                              color=(1.0, 1.0, 1.0) if look is None else look.lamp_color))
+    if rng.random() < 0.5:
+        d = np.array([rng.uniform(-1, 1), rng.uniform(-1, 1), -rng.uniform(0.6, 1.5)])
+        scene.lights.append(Light("directional", direction=tuple(d / np.linalg.norm(d)),
+                                  intensity=float(rng.uniform(0.15, 0.35)),
+                                  color=(1.0, 1.0, 1.0) if look is None else look.light2_color))
+    amb = rng.uniform(0.15, 0.32)
+    tint = 1 + rng.uniform(-0.06, 0.06, 3)
+    scene.ambient = tuple(float(x) for x in amb * tint) if look is None else look.ambient
+
+
+def _appearance(config: TubeRackConfig, seed: int, index: int) -> DrawnAppearance | None:
+    if config.appearance not in APPEARANCES:
+        raise UsageError(f"unknown appearance {config.appearance!r}; choose {' or '.join(APPEARANCES)}")
+    a = APPEARANCES[config.appearance]
+    return None if a is None else draw_appearance(a, _rng(seed, index, _APPEARANCE))
+
+
 def make_tuberack_scene(seed: int, index: int, config: TubeRackConfig | None = None,
                         rack: RackModel | None = None) -> TubeRackScene:
     """Build scene ``index`` of a run seeded ``seed`` (same result whatever the run's length)."""
     config = config or TubeRackConfig()
+    look = _appearance(config, seed, index)
     rack = rack or RackModel.standard()
     rng = _rng(seed, index, _SCENE)
     catalogue = get_types(list(config.type_names) if config.type_names else None)
@@ -355,7 +387,11 @@ def make_tuberack_scene(seed: int, index: int, config: TubeRackConfig | None = N
         if bad:
             raise UsageError(f"unknown rack colour(s) {', '.join(bad)}; known: {', '.join(RACK_COLORS)}")
         rack_color_name = config.rack_colors[int(_rng(seed, index, _SCENE, 1).integers(len(config.rack_colors)))]
-    scene.bodies += _rack_bodies(rack, T_world_rack, RACK_COLORS[rack_color_name], int(rng.integers(1 << 30)))
+    rack_rgb = RACK_COLORS[rack_color_name]
+    if look is not None and not config.rack_colors:  # a shifted appearance's own rack colours (none of ours)
+        rack_color_name = look.rack_color
+        rack_rgb = APPEARANCES[config.appearance].rack_colors[rack_color_name]  # type: ignore[union-attr]
+    scene.bodies += _rack_bodies(rack, T_world_rack, rack_rgb, int(rng.integers(1 << 30)))
 
     tubes: list[PlacedTube] = []
     glass = Material((0.78, 0.8, 0.82), specular=0.5, roughness=0.12)
@@ -369,19 +405,13 @@ def make_tuberack_scene(seed: int, index: int, config: TubeRackConfig | None = N
         scene.bodies += _cap_bodies(t, T_wt, cap_id, rng)
         tubes.append(PlacedTube(r, c, t, T_rack_tube, tilt, tube_id, cap_id))
 
-    # Lighting: a ceiling lamp somewhere above, sometimes a second oblique light, a tinted ambient term.
-    lamp = np.array([rng.uniform(-0.5, 0.5), rng.uniform(-0.5, 0.5), rng.uniform(0.9, 1.5)])
-    scene.lights.append(Light("point", tuple(lamp), intensity=float(rng.uniform(0.55, 0.9) * lamp @ lamp)))
-    if rng.random() < 0.5:
-        d = np.array([rng.uniform(-1, 1), rng.uniform(-1, 1), -rng.uniform(0.6, 1.5)])
-        scene.lights.append(Light("directional", direction=tuple(d / np.linalg.norm(d)),
-                                  intensity=float(rng.uniform(0.15, 0.35))))
-    amb = rng.uniform(0.15, 0.32)
-    tint = 1 + rng.uniform(-0.06, 0.06, 3)
-    scene.ambient = tuple(float(x) for x in amb * tint)
+    _add_lights(scene, rng, look)
     if config.white_level is not None:
-        _set_exposure(scene, T_world_rack[:3, 3] + [0.0, 0.0, rack.top_height_mm / 1000],
-                      float(_rng(seed, index, _EXPOSURE).uniform(*config.white_level)))
+        white = float(_rng(seed, index, _EXPOSURE).uniform(*config.white_level)) if look is None else look.white_level
+        _set_exposure(scene, T_world_rack[:3, 3] + [0.0, 0.0, rack.top_height_mm / 1000], white)
+    if look is not None:  # the camera's fixed white balance and tone curve travel with the scene's config
+        config = replace(config, render=replace(config.render, white_balance=look.white_balance, gamma=look.gamma,
+                                                s_curve=look.s_curve))
 
     sensor = get_sensor(config.sensor)
     meta = {"rack_color": rack_color_name, "table_texture": tspec["texture"], "n_lights": len(scene.lights),
