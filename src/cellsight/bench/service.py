@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import signal
 import socket
 import subprocess
@@ -206,6 +207,8 @@ def run(out_dir: str | Path, seed: int = 0, requests: int = 200, timing_runs: in
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    for scratch in ("data", "data_kill", "scan"):  # the bench's own folders: every run starts empty
+        shutil.rmtree(out / scratch, ignore_errors=True)
     scan = write_tuberack_scan(out / "scan", seed, 0, TubeRackConfig(image_size=(848, 480)))
     frame = scan / "global"
     (scan / "gt.json").unlink()
