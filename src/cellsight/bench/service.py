@@ -12,6 +12,7 @@
 
 from __future__ import annotations
 
+import http.client
 import json
 import os
 import shutil
@@ -148,7 +149,7 @@ def durability(data: Path, body: bytes, ctype: str, seed: int, scans: tuple[byte
     def post(_: int) -> None:
         try:
             code, raw = _request(srv.url + "/v1/tuberack/occupancy", body, ctype, timeout=60)
-        except OSError:
+        except (OSError, http.client.HTTPException):  # killed mid-answer: not answered
             return
         if code == 200:
             with lock:
@@ -157,7 +158,7 @@ def durability(data: Path, body: bytes, ctype: str, seed: int, scans: tuple[byte
     def scan() -> None:
         try:
             _request(srv.url + "/v1/tuberack/scan", scans[1], "application/json", timeout=120)
-        except OSError:
+        except (OSError, http.client.HTTPException):
             pass
 
     threads = [threading.Thread(target=scan)] + [threading.Thread(target=post, args=(i,)) for i in range(posts)]

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import sys
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
@@ -148,8 +149,9 @@ def output_errors(*outputs: Path | None) -> Iterator[None]:
 
 
 def progress(items: Iterable[T], total: int, description: str) -> Iterator[T]:
-    """Iterate with a rich progress bar on stderr (hidden with --quiet)."""
-    if state.QUIET:
+    """Iterate with a rich progress bar on stderr (hidden with --quiet, and when stderr is not a terminal: a log or
+    a pipe gets no bar, and no blank line before an error)."""
+    if state.QUIET or not sys.stderr.isatty():
         yield from items
         return
     with Progress(
