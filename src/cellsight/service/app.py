@@ -67,12 +67,12 @@ async def _body(request: Request, limit: int) -> bytes:
     """The request body, refused with 413 beyond ``limit`` bytes (by Content-Length, or while streaming)."""
     n = request.headers.get("content-length")
     if n is not None and n.isdigit() and int(n) > limit:
-        raise TooLarge(f"upload of {int(n)} bytes exceeds --max-upload-mb ({limit >> 20} MiB)")
+        raise TooLarge(f"upload of {int(n)} bytes exceeds --max-upload-mb ({limit / (1 << 20):g} MiB)")
     chunks, size = [], 0
     async for chunk in request.stream():
         size += len(chunk)
         if size > limit:
-            raise TooLarge(f"upload exceeds --max-upload-mb ({limit >> 20} MiB)")
+            raise TooLarge(f"upload exceeds --max-upload-mb ({limit / (1 << 20):g} MiB)")
         chunks.append(chunk)
     return b"".join(chunks)
 
@@ -97,10 +97,13 @@ async def _frame_request(request: Request, limit: int) -> tuple[dict[str, bytes]
     except Exception as e:  # starlette's MultiPartException / a malformed boundary
         raise InputError(f"malformed multipart form ({_one_line(e)})") from None
     files: dict[str, bytes] = {}
-    for key, value in form.multi_items():
-        if key not in FORM_FIELDS:
-            raise InputError(f"unknown form field {key!r} (expected {', '.join(FORM_FIELDS)})")
-        files[key] = await value.read() if hasattr(value, "read") else str(value).encode()
+    try:
+        for key, value in form.multi_items():
+            if key not in FORM_FIELDS:
+                raise InputError(f"unknown form field {key!r} (expected {', '.join(FORM_FIELDS)})")
+            files[key] = await value.read() if hasattr(value, "read") else str(value).encode()
+    finally:
+        await form.close()  # the parser's spooled temp files
     return files, False
 
 
