@@ -188,3 +188,18 @@ def run_jobs(fn: Callable[[Any], Any], jobs: list[Any], workers: int, descriptio
     ) as bar:
         task = bar.add_task(description, total=n)
         return run(lambda _i, _r: bar.advance(task))
+
+
+def rerun_option() -> Any:
+    """The ``--rerun FILE.rrd`` option of the cell commands and loops (docs/rerun.md)."""
+    import typer
+
+    return typer.Option(None, "--rerun", help="Write a rerun recording (.rrd) here (docs/rerun.md).")
+
+
+def rerun_spawn_option() -> Any:
+    """The ``--rerun-spawn`` option beside ``--rerun``."""
+    import typer
+
+    return typer.Option(False, "--rerun-spawn", help="Open the recording in a rerun viewer, when one can be started.")
+

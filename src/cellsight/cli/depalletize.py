@@ -7,7 +7,16 @@ from pathlib import Path
 
 import typer
 
-from cellsight.cli.common import check_outputs, output_dir, progress, say, write_json, write_png
+from cellsight.cli.common import (
+    check_outputs,
+    output_dir,
+    progress,
+    rerun_option,
+    rerun_spawn_option,
+    say,
+    write_json,
+    write_png,
+)
 from cellsight.cli.sim import ray_option
 
 app = typer.Typer(help="Depalletizing camshafts: plan grasps, run the pick-and-place loop.", no_args_is_help=True)
@@ -41,9 +50,8 @@ def plan(
                                        help="product.yaml, or a shipped product: camshaft_short | camshaft_medium | "
                                             "camshaft_long | camshaft_any [default: camshaft_any]. Candidates "
                                             "that are not the product are never planned."),
-    rerun: Path | None = typer.Option(None, "--rerun", help="Write a rerun recording (.rrd) here (docs/rerun.md)."),
-    rerun_spawn: bool = typer.Option(False, "--rerun-spawn", help="Open the recording in a rerun viewer, when one "
-                                     "can be started."),
+    rerun: Path | None = rerun_option(),
+    rerun_spawn: bool = rerun_spawn_option(),
 ) -> None:
     """Instances, grasp points (camera and robot frame) and the pick order of one frame.
 
@@ -102,9 +110,8 @@ def run(
     mode: str = typer.Option("realistic", "--mode",
                              help="realistic: what a real cell knows (calibrated hand-eye, product.yaml, lift from "
                                   "depth, Table 2 noise); oracle: the simulator's truths (labelled oracle)."),
-    rerun: Path | None = typer.Option(None, "--rerun", help="Write a rerun recording (.rrd) here (docs/rerun.md)."),
-    rerun_spawn: bool = typer.Option(False, "--rerun-spawn", help="Open the recording in a rerun viewer, when one "
-                                     "can be started."),
+    rerun: Path | None = rerun_option(),
+    rerun_spawn: bool = rerun_spawn_option(),
 ) -> None:
     """Empty simulated pallets: capture, plan, pick, platform, conveyor; log every pick and summarise."""
     from cellsight.cells.depalletize.pipeline import PlanConfig

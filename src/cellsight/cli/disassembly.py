@@ -8,7 +8,7 @@ from typing import Any
 
 import typer
 
-from cellsight.cli.common import check_outputs, progress, run_jobs, say, write_json
+from cellsight.cli.common import check_outputs, progress, rerun_option, rerun_spawn_option, run_jobs, say, write_json
 from cellsight.core.errors import InputError, UsageError
 
 app = typer.Typer(help="Hard-drive scene analysis: gaps, pixel-to-3D mapping, predicates.", no_args_is_help=True)
@@ -46,9 +46,8 @@ def gaps(
     overlay_path: Path = typer.Option(None, "--overlay-path", help="Where to write the overlay (implies --overlay)."),
     recesses: bool = typer.Option(False, "--recesses", help="Also report containers' interiors (a raised rim "
                                   "around a lower floor, e.g. a bin) with their volumes (0.1-1 s more)."),
-    rerun: Path = typer.Option(None, "--rerun", help="Write a rerun recording (.rrd) here (docs/rerun.md)."),
-    rerun_spawn: bool = typer.Option(False, "--rerun-spawn", help="Open the recording in a rerun viewer, when one "
-                                     "can be started."),
+    rerun: Path = rerun_option(),
+    rerun_spawn: bool = rerun_spawn_option(),
 ) -> None:
     """Gaps (openings) in a depth frame or point cloud: centres, bounds and volumes; optionally recesses."""
     from cellsight.cells.disassembly.gaps import detect_gaps
@@ -93,9 +92,8 @@ def analyze(
     parts_model: list[Path] = typer.Option(None, "--parts-model", help="Parts model folder (`cellsight train "
                                            "parts`); repeat for both variants. Default: the shipped ones."),
     no_parts: bool = typer.Option(False, "--no-parts", help="Skip part segmentation."),
-    rerun: Path = typer.Option(None, "--rerun", help="Write a rerun recording (.rrd) here (docs/rerun.md)."),
-    rerun_spawn: bool = typer.Option(False, "--rerun-spawn", help="Open the recording in a rerun viewer, when one "
-                                     "can be started."),
+    rerun: Path = rerun_option(),
+    rerun_spawn: bool = rerun_spawn_option(),
 ) -> None:
     """All detectors on one scene, merged into one predicate document (predicates.json)."""
     from cellsight.cells.disassembly.gaps import GapConfig
@@ -151,9 +149,8 @@ def screws(
     sources: str = typer.Option("all", "--sources", help="all (Hough + blobs) | hough"),
     form_factor: str = typer.Option("auto", "--form-factor", help="Drive size for the scale from its outline when "
                                     "there is no depth, pose or --distance-m: auto | 3.5 | 2.5."),
-    rerun: Path = typer.Option(None, "--rerun", help="Write a rerun recording (.rrd) here (docs/rerun.md)."),
-    rerun_spawn: bool = typer.Option(False, "--rerun-spawn", help="Open the recording in a rerun viewer, when one "
-                                     "can be started."),
+    rerun: Path = rerun_option(),
+    rerun_spawn: bool = rerun_spawn_option(),
 ) -> None:
     """Screw heads: circle candidates classified by the CNN ensemble (sizes in mm need depth, a distance, or the
     drive's outline in view)."""
@@ -205,9 +202,8 @@ def parts(
     model: Path = typer.Option(None, "--model", help="Parts model folder (default: the shipped rgb model)."),
     form_factor: str = typer.Option("auto", "--form-factor", help="Drive size for the scale from its outline: "
                                     "auto | 3.5 | 2.5."),
-    rerun: Path = typer.Option(None, "--rerun", help="Write a rerun recording (.rrd) here (docs/rerun.md)."),
-    rerun_spawn: bool = typer.Option(False, "--rerun-spawn", help="Open the recording in a rerun viewer, when one "
-                                     "can be started."),
+    rerun: Path = rerun_option(),
+    rerun_spawn: bool = rerun_spawn_option(),
 ) -> None:
     """Drive parts (the 12-class taxonomy) with masks in one image, plus the drive's outline and pixel scale."""
     from cellsight.cells.disassembly.parts_image import find_image_parts, parts_overlay

@@ -6,7 +6,16 @@ from pathlib import Path
 
 import typer
 
-from cellsight.cli.common import check_outputs, output_dir, output_errors, say, write_json, write_png
+from cellsight.cli.common import (
+    check_outputs,
+    output_dir,
+    output_errors,
+    rerun_option,
+    rerun_spawn_option,
+    say,
+    write_json,
+    write_png,
+)
 
 app = typer.Typer(help="Tube-rack cell: rack localisation and slot occupancy.", no_args_is_help=True)
 
@@ -50,9 +59,8 @@ def occupancy(
                                "paper's whole-frame model; 5x10 racks only) | auto"),
     depth_model: Path | None = typer.Option(None, "--depth-model", help="Local Depth Anything V2 folder (RGB-only "
                                             "frames, learned method); default $CELLSIGHT_DEPTH_ANYTHING."),
-    rerun: Path | None = typer.Option(None, "--rerun", help="Write a rerun recording (.rrd) here (docs/rerun.md)."),
-    rerun_spawn: bool = typer.Option(False, "--rerun-spawn", help="Open the recording in a rerun viewer, when one "
-                                     "can be started."),
+    rerun: Path | None = rerun_option(),
+    rerun_spawn: bool = rerun_spawn_option(),
 ) -> None:
     """Localise the rack and decide which slots hold a tube."""
     import open3d  # noqa: F401  (imported here so the reported timings are the algorithm's, not the import's)
@@ -93,9 +101,8 @@ def analyze(
     library: Path | None = typer.Option(None, "--library", help="Type library (SQLite); created when missing."),
     out: Path | None = typer.Option(None, "--out", help="Write the result JSON here."),
     scan_id: str | None = typer.Option(None, "--scan-id", help="Id stored with the observations (default: path)."),
-    rerun: Path | None = typer.Option(None, "--rerun", help="Write a rerun recording (.rrd) here (docs/rerun.md)."),
-    rerun_spawn: bool = typer.Option(False, "--rerun-spawn", help="Open the recording in a rerun viewer, when one "
-                                     "can be started."),
+    rerun: Path | None = rerun_option(),
+    rerun_spawn: bool = rerun_spawn_option(),
 ) -> None:
     """Occupancy, cap measurements and tube types (zero-shot, growing the library)."""
     import open3d  # noqa: F401  (timings below are the algorithm's, not the import's)
@@ -138,9 +145,8 @@ def scan(
     tubes: str = typer.Option("10:50", "--tubes", help="Tubes in the simulated rack, N or MIN:MAX."),
     types: str = typer.Option("1:4", "--types", help="Tube types, N or MIN:MAX."),
     planner: str = typer.Option("planned", "--planner", help="planned (few views, short tour) | raster (per slot)"),
-    rerun: Path | None = typer.Option(None, "--rerun", help="Write a rerun recording (.rrd) here (docs/rerun.md)."),
-    rerun_spawn: bool = typer.Option(False, "--rerun-spawn", help="Open the recording in a rerun viewer, when one "
-                                     "can be started."),
+    rerun: Path | None = rerun_option(),
+    rerun_spawn: bool = rerun_spawn_option(),
 ) -> None:
     """Active scan: global view, occupancy, view planning, in-hand views; writes a scan folder + motion time."""
     from cellsight.cli.sim import parse_range
