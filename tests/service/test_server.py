@@ -10,7 +10,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
-from service_helpers import get_json, multipart, post_frame, request, start_server
+from service_helpers import frame_files, get_json, multipart, post_frame, request, start_server
 
 from cellsight.cli.main import main
 from cellsight.service.vision import ServiceConfig
@@ -138,6 +138,20 @@ def test_upload_limit_413(tmp_path, rack_frame):
     try:
         code, doc = post_frame(run.url + "/v1/tuberack/occupancy", rack_frame)
         assert code == 413 and "max-upload-mb" in doc["error"]
+    finally:
+        run.stop()
+
+
+def test_upload_limit_413_when_streamed_without_length(tmp_path, rack_frame):
+    """A chunked upload (no Content-Length) over the limit is read to its end and answered 413, not cut off."""
+    body, ctype = multipart(frame_files(rack_frame))
+    run = start_server(ServiceConfig(data=tmp_path / "d", max_upload_mb=0.05))
+    try:
+        chunks = (body[i:i + 4096] for i in range(0, len(body), 4096))
+        code, raw, _ = request(run.url + "/v1/tuberack/occupancy", method="POST", body=chunks,
+                               headers={"Content-Type": ctype, "Transfer-Encoding": "chunked"})
+        assert code == 413 and "max-upload-mb" in json.loads(raw)["error"]
+        assert run.service.store.count() == 0
     finally:
         run.stop()
 

@@ -63,16 +63,32 @@ class Merge(BaseModel):
     drop: int
 
 
+DRAIN_BYTES = 256 << 20  # an over-limit upload up to this size is read (and dropped) so the client gets its 413
+
+
+async def _drain(request: Request, seen: int) -> None:
+    """Read and drop the rest of an over-limit body (up to ``DRAIN_BYTES``), so that a client still sending is not
+    cut off with a broken pipe before it can read the 413; beyond that the connection is closed mid-upload."""
+    async for chunk in request.stream():
+        seen += len(chunk)
+        if seen > DRAIN_BYTES:
+            break
+
+
 async def _body(request: Request, limit: int) -> bytes:
     """The request body, refused with 413 beyond ``limit`` bytes (by Content-Length, or while streaming)."""
+    mib = f"{limit / (1 << 20):g} MiB"
     n = request.headers.get("content-length")
     if n is not None and n.isdigit() and int(n) > limit:
-        raise TooLarge(f"upload of {int(n)} bytes exceeds --max-upload-mb ({limit / (1 << 20):g} MiB)")
+        if int(n) <= DRAIN_BYTES:
+            await _drain(request, 0)
+        raise TooLarge(f"upload of {int(n)} bytes exceeds --max-upload-mb ({mib})")
     chunks, size = [], 0
     async for chunk in request.stream():
         size += len(chunk)
         if size > limit:
-            raise TooLarge(f"upload exceeds --max-upload-mb ({limit / (1 << 20):g} MiB)")
+            await _drain(request, size)
+            raise TooLarge(f"upload exceeds --max-upload-mb ({mib})")
         chunks.append(chunk)
     return b"".join(chunks)
 
