@@ -73,3 +73,50 @@ def test_write_folder_atomic_keeps_other_files_and_cleans_up(tmp_path):
     with pytest.raises(RuntimeError):
         write_folder_atomic(tmp_path / "other", broken)
     assert sorted(x.name for x in tmp_path.iterdir()) == ["frame"]
+
+
+def test_write_image_same_bytes_as_imwrite_and_refuses_unencodable(tmp_path):
+    import cv2
+    import numpy as np
+
+    from cellsight.core.files import write_image
+
+    img = (np.arange(48 * 64 * 3) % 251).astype(np.uint8).reshape(48, 64, 3)
+    cv2.imwrite(str(tmp_path / "ref.png"), img, [cv2.IMWRITE_PNG_COMPRESSION, 3])
+    write_image(tmp_path / "ours.png", img, [cv2.IMWRITE_PNG_COMPRESSION, 3])
+    assert (tmp_path / "ours.png").read_bytes() == (tmp_path / "ref.png").read_bytes()
+    with pytest.raises(InputError, match="could not encode"):
+        write_image(tmp_path / "bad.xyz", img)
+    assert sorted(x.name for x in tmp_path.iterdir()) == ["ours.png", "ref.png"]
+
+
+def test_save_frame_writes_each_file_whole(tmp_path, monkeypatch):
+    """A frame folder's files are each renamed into place: a failure while writing one leaves the earlier ones whole,
+    no partial file and no temp file."""
+    import numpy as np
+
+    from cellsight.core import files
+    from cellsight.core.camera import CameraIntrinsics
+    from cellsight.core.frame import RGBDFrame, load_frame, save_frame
+
+    k = CameraIntrinsics(40, 30, 50.0, 50.0, 20.0, 15.0)
+    f = RGBDFrame(k, np.full((30, 40, 3), 90, np.uint8), np.full((30, 40), 0.5, np.float32))
+    save_frame(f, tmp_path / "fr")
+    assert sorted(x.name for x in (tmp_path / "fr").iterdir()) == ["camera.json", "depth.png", "rgb.png"]
+    before = (tmp_path / "fr" / "depth.png").read_bytes()
+    real = os.replace
+
+    def fail_on_depth(src, dst):
+        if str(dst).endswith("depth.png"):
+            raise OSError(28, "No space left on device")
+        return real(src, dst)
+
+    monkeypatch.setattr(files.os, "replace", fail_on_depth)
+    with pytest.raises(OSError):
+        save_frame(RGBDFrame(k, f.rgb, np.full((30, 40), 0.7, np.float32)), tmp_path / "fr")
+    monkeypatch.undo()
+    assert sorted(x.name for x in (tmp_path / "fr").iterdir()) == ["camera.json", "depth.png", "rgb.png"]
+    assert (tmp_path / "fr" / "depth.png").read_bytes() == before
+    assert float(np.nanmedian(load_frame(tmp_path / "fr").depth_m)) == pytest.approx(0.5, abs=1e-3)
+    save_frame(f, tmp_path / "f.npz")
+    assert sorted(x.name for x in tmp_path.iterdir()) == ["f.npz", "fr"]

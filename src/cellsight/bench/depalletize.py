@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from cellsight.core.files import write_image
 from cellsight.segment.metrics import f1_score, match_label_image
 
 EVAL_SEED = 990_000
@@ -149,9 +150,7 @@ def run(pallets: int = 10, layers: int | None = 2, lengths: tuple[str, ...] = ("
         "wall_s": round(time.perf_counter() - t_start, 1),
     }
     if out is not None:
-        import cv2
-
-        cv2.imwrite(str(out / "grasp_error.png"), residual_plot(np.array(errs, float), "grasp error (mm)"))
+        write_image(out / "grasp_error.png", residual_plot(np.array(errs, float), "grasp error (mm)"))
         (out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")
     return summary
 

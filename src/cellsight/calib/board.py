@@ -25,7 +25,7 @@ import yaml
 
 from cellsight.core.camera import CameraIntrinsics
 from cellsight.core.errors import ConfigError, InputError, NoDataError, read_float, read_int
-from cellsight.core.files import check_yaml_nesting
+from cellsight.core.files import check_yaml_nesting, write_atomic
 from cellsight.core.transforms import make_transform
 
 #: Squares along a board side: printed ChArUco boards have 5-15; 100 bounds the generated image and the detector.
@@ -91,8 +91,7 @@ class CharucoSpec:
 
     def to_yaml(self, path: str | os.PathLike[str]) -> Path:
         p = Path(path)
-        p.write_text(yaml.safe_dump(asdict(self), sort_keys=False))
-        return p
+        return write_atomic(p, yaml.safe_dump(asdict(self), sort_keys=False))
 
     @property
     def size_m(self) -> tuple[float, float]:

@@ -15,7 +15,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 
 from cellsight.cli import state
 from cellsight.core.errors import InputError, UsageError
-from cellsight.core.files import write_atomic
+from cellsight.core.files import write_atomic, write_image
 
 T = TypeVar("T")
 console = Console(highlight=False, soft_wrap=True)
@@ -63,17 +63,14 @@ def write_json(data: Any, path: str | Path | None) -> None:
 
 
 def write_png(path: str | Path, img: Any, params: Sequence[int] = ()) -> Path:
-    """Write an image (BGR, as OpenCV draws it) as ``cv2.imwrite`` would (same bytes), atomically."""
-    import cv2
-
+    """Write an image (BGR, as OpenCV draws it) as ``cv2.imwrite`` would (same bytes), atomically; errors as
+    ``write_bytes`` gives them."""
     p = Path(path)
+    _parent(p)
     try:
-        ok, buf = cv2.imencode(p.suffix or ".png", img, list(params))
-    except cv2.error:
-        ok = False
-    if not ok:
-        raise InputError(f"{p}: could not encode the image")
-    return write_bytes(p, buf.tobytes())
+        return write_image(p, img, params)
+    except OSError as e:
+        raise _cannot(p, e) from None
 
 
 def _key(p: Path) -> Path:

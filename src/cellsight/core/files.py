@@ -9,7 +9,7 @@ import os
 import re
 import shutil
 import tempfile
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -75,6 +75,21 @@ def write_atomic(path: str | os.PathLike[str], data: bytes | str) -> Path:
         Path(tmp).unlink(missing_ok=True)
         raise
     return p
+
+
+def write_image(path: str | os.PathLike[str], img: Any, params: Sequence[int] = ()) -> Path:
+    """Write an image (BGR, as OpenCV draws it) with the codec of ``path``'s suffix, as ``cv2.imwrite`` would (same
+    bytes), atomically; InputError when it cannot be encoded."""
+    import cv2
+
+    p = Path(path)
+    try:
+        ok, buf = cv2.imencode(p.suffix or ".png", img, list(params))
+    except cv2.error:
+        ok = False
+    if not ok:
+        raise InputError(f"{p}: could not encode the image")
+    return write_atomic(p, buf.tobytes())
 
 
 def copy_atomic(src: str | os.PathLike[str], dst: str | os.PathLike[str]) -> Path:

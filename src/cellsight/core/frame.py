@@ -7,6 +7,7 @@ and an optional free-form ``meta.json``. A ``.npz`` with the same fields is acce
 
 from __future__ import annotations
 
+import io
 import json
 import math
 import os
@@ -25,6 +26,7 @@ import numpy as np
 
 from cellsight.core.camera import MAX_IMAGE_SIDE, CameraIntrinsics
 from cellsight.core.errors import CellsightError, ConfigError, InputError, NoDataError, read_float
+from cellsight.core.files import write_atomic, write_image
 from cellsight.core.geometry import backproject_depth
 from cellsight.core.transforms import check_transform
 
@@ -436,19 +438,23 @@ def save_frame(frame: RGBDFrame, path: str | os.PathLike[str], extra_meta: dict[
         if frame.depth_m is not None:
             arrays["depth"] = depth_to_u16(frame.depth_m, frame.depth_scale)
         p.parent.mkdir(parents=True, exist_ok=True)
-        np.savez_compressed(p, **arrays)
+        buf = io.BytesIO()
+        np.savez_compressed(buf, **arrays)
+        write_atomic(p, buf.getvalue())
         return p
     p.mkdir(parents=True, exist_ok=True)
-    (p / "camera.json").write_text(json.dumps(cam, indent=1) + "\n")
+    write_atomic(p / "camera.json", json.dumps(cam, indent=1) + "\n")
     if frame.rgb is not None:
         _write_png(p / "rgb.png", cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2BGR))
     if frame.depth_m is not None:
         _write_png(p / "depth.png", depth_to_u16(frame.depth_m, frame.depth_scale))
     if meta:
-        (p / "meta.json").write_text(json.dumps(meta, indent=1, sort_keys=True) + "\n")
+        write_atomic(p / "meta.json", json.dumps(meta, indent=1, sort_keys=True) + "\n")
     return p
 
 
 def _write_png(path: Path, img: np.ndarray) -> None:
-    if not cv2.imwrite(str(path), img, [cv2.IMWRITE_PNG_COMPRESSION, 3]):
-        raise InputError(f"{path}: could not write PNG")
+    """``img`` as a PNG at ``path``, written atomically (a reader never sees half an image)."""
+    write_image(path, img, [cv2.IMWRITE_PNG_COMPRESSION, 3])
+
+

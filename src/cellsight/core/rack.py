@@ -17,7 +17,7 @@ import numpy as np
 import yaml
 
 from cellsight.core.errors import ConfigError, InputError, read_float, read_floats, read_int
-from cellsight.core.files import check_yaml_nesting
+from cellsight.core.files import check_yaml_nesting, write_atomic
 
 # Physical bounds of a rack. They keep a typo (22000 mm for 220 mm, rows: 5000) from reaching code that allocates
 # per-slot arrays or renders the rack (a 22 m rack of 22 mm slots is a million slots and tens of GB): refused here,
@@ -132,8 +132,7 @@ class RackModel:
 
     def to_yaml(self, path: str | os.PathLike[str]) -> Path:
         p = Path(path)
-        p.write_text(yaml.safe_dump(self.to_dict(), sort_keys=False))
-        return p
+        return write_atomic(p, yaml.safe_dump(self.to_dict(), sort_keys=False))
 
     @property
     def shape(self) -> tuple[int, int]:

@@ -21,6 +21,7 @@ import cv2
 import numpy as np
 
 from cellsight.core.errors import InputError
+from cellsight.core.files import write_image
 from cellsight.core.instances import Instances, masks_to_boxes
 
 #: The paper's matching threshold for P/R/F1 (MaskNet evaluation).
@@ -327,9 +328,7 @@ def _plot(series: Sequence[tuple[str, np.ndarray, np.ndarray]], xlabel: str, yla
 def _write(path: str | Path, img: np.ndarray) -> Path:
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(p), img):
-        raise InputError(f"{p}: cannot write the plot")
-    return p
+    return write_image(p, img)
 
 
 def draw_pr_curves(path: str | Path, curves: Sequence[PRCurve], title: str = "Precision-recall") -> Path:

@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 
 from cellsight.cells.disassembly.gaps import GapResult
-from cellsight.core.errors import InputError
+from cellsight.core.files import write_image
 from cellsight.core.frame import RGBDFrame
 
 _COLORS = [(230, 60, 60), (60, 200, 90), (70, 110, 240), (240, 200, 40), (200, 80, 220), (40, 210, 220)]
@@ -40,5 +40,4 @@ def gaps_overlay(frame: RGBDFrame, result: GapResult) -> np.ndarray:
 def write_overlay(img: np.ndarray, path: str | Path) -> None:
     p = Path(path)
     p.parent.mkdir(parents=True, exist_ok=True)
-    if not cv2.imwrite(str(p), cv2.cvtColor(img, cv2.COLOR_RGB2BGR)):
-        raise InputError(f"{p}: cannot write the overlay image")
+    write_image(p, cv2.cvtColor(img, cv2.COLOR_RGB2BGR))

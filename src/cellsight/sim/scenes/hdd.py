@@ -25,6 +25,7 @@ from scipy.spatial.transform import Rotation
 from cellsight.core.camera import CameraIntrinsics
 from cellsight.core.classes import CLASS_ID, CLASSES
 from cellsight.core.errors import UsageError
+from cellsight.core.files import write_image
 from cellsight.core.transforms import look_at, make_transform
 from cellsight.sim import primitives as prim
 from cellsight.sim.render import RenderConfig
@@ -431,8 +432,6 @@ def write_hdd_scene(out_dir: str | Path, seed: int, index: int, config: HddConfi
     """Render scene ``index`` and write ``top/`` (monocular RGB; its exact depth as ``depth_gt.png``), ``rgbd/``
     (RGB-D frame from the 45-degree stereo camera), ``gt.json`` and ``gaps.png``. Returns the folder. ``views``
     picks the cameras to render (a view left out is simply absent; the scene and its GT do not change)."""
-    import cv2
-
     from cellsight.core.frame import RGBDFrame
     from cellsight.sim.capture import Capture, capture, write_capture, write_json
     from cellsight.sim.render import Renderer
@@ -464,11 +463,11 @@ def write_hdd_scene(out_dir: str | Path, seed: int, index: int, config: HddConfi
         p = write_capture(cap, out / view.name, meta)
         if view.name == "top":
             d = np.nan_to_num(cap.render.depth_m / 0.0001, nan=0).clip(0, 65535).astype(np.uint16)
-            cv2.imwrite(str(p / "depth_gt.png"), d)
+            write_image(p / "depth_gt.png", d)
         ids, counts = np.unique(cap.instance_ids, return_counts=True)
         gt["views"][view.name] = {"T_world_camera": np.round(view.T_world_camera, 9).tolist(),
                                   "visible_px": {str(int(i)): int(c) for i, c in zip(ids, counts) if i}}
     _, _, grid = hs.gaps()
-    cv2.imwrite(str(out / "gaps.png"), grid)
+    write_image(out / "gaps.png", grid)
     write_json(out / "gt.json", gt)
     return out
