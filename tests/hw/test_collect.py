@@ -121,6 +121,22 @@ def test_torn_journal_line_and_half_written_frame(make_cell, rack, tmp_path, uni
     assert_same(snapshot(out), uninterrupted)
 
 
+def test_corrupt_journal_refused_before_anything_is_written(make_cell, rack, tmp_path):
+    """A journal corrupt before its last line refuses the resumed run, and the refused run changes nothing: not
+    collect.json (whose steps a longer run would grow), not the journal, no frame."""
+    from cellsight.core.errors import InputError
+
+    out = tmp_path / "ds"
+    run(make_cell, rack, out, steps=2)
+    lines = (out / "journal.jsonl").read_text().splitlines()
+    (out / "journal.jsonl").write_text("\n".join([lines[0], "{not json", *lines[1:]]) + "\n")
+    before = {p.relative_to(out): p.read_bytes() for p in sorted(out.rglob("*")) if p.is_file()}
+    world, cam, arm = make_cell(rack)
+    with pytest.raises(InputError, match="line 2 is corrupt"):
+        collect_rearrange(cam, arm, rack, random_state(rack, 12, 3), 4, out, 3, cam.capture_pose(), {"camera": "sim"})
+    assert {p.relative_to(out): p.read_bytes() for p in sorted(out.rglob("*")) if p.is_file()} == before
+
+
 def test_mismatched_rerun_and_foreign_folder(make_cell, rack, tmp_path):
     out = tmp_path / "ds"
     run(make_cell, rack, out, steps=1)

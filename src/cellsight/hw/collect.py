@@ -181,8 +181,9 @@ class _Collection:
     k: int
 
 
-def _open_dataset(out: Path, rack: RackModel, initial: RackState, settings: dict[str, Any]) -> bool:
-    """Check (resume) or start the dataset folder, write collect.json, drop half-written frames; resumed?"""
+def _check_dataset(out: Path, settings: dict[str, Any]) -> bool:
+    """Check a dataset folder without writing to it: a resumed run's settings match and its frames are whole, or
+    the folder is new or empty; resumed?"""
     cfg_path = out / "collect.json"
     resumed = cfg_path.exists()
     if resumed:
@@ -191,15 +192,20 @@ def _open_dataset(out: Path, rack: RackModel, initial: RackState, settings: dict
             if not (d / "gt.json").exists():
                 raise InputError(f"{d}: exists without gt.json (not a frame this run wrote completely); move it "
                                  "away and rerun the same command to resume")
-    else:
-        if out.exists() and any(out.iterdir()):
-            raise UsageError(f"{out} is not empty and holds no collection run (collect.json); use a new --out")
+    elif out.exists() and any(out.iterdir()):
+        raise UsageError(f"{out} is not empty and holds no collection run (collect.json); use a new --out")
+    return resumed
+
+
+def _start_dataset(out: Path, rack: RackModel, initial: RackState, settings: dict[str, Any], resumed: bool) -> None:
+    """Write collect.json (a resumed run's steps may have grown) and, on a new run, the folder and its initial
+    state; drop half-written frames. Called only once every check has passed."""
+    if not resumed:
         (out / "frames").mkdir(parents=True, exist_ok=True)
         write_atomic(out / "initial_state.json", json.dumps(initial.to_json(rack.name), indent=1) + "\n")
-    write_atomic(cfg_path, json.dumps(settings, indent=1) + "\n")  # steps may have grown
+    write_atomic(out / "collect.json", json.dumps(settings, indent=1) + "\n")
     for stale in (out / "frames").glob(".*.tmp"):
         shutil.rmtree(stale)
-    return resumed
 
 
 def last_placed_move(events: list[dict[str, Any]], done: int) -> dict[str, Any] | None:
@@ -284,15 +290,15 @@ def collect_rearrange(camera: Camera, arm: Arm, rack: RackModel, initial: RackSt
     settings = {"seed": seed, "rack": rack.to_dict(), "initial": initial.to_json(rack.name), **(settings or {}),
                 "steps": steps}
     journal = Journal(out / "journal.jsonl")
-    resumed = _open_dataset(out, rack, initial, settings)
-    events = journal.read()
+    resumed = _check_dataset(out, settings)
+    events = journal.read() if resumed else []
     state, done, pending = replay(initial, events, str(journal.path))
+    if pending is not None and not (frame_dir(out, done) / "gt.json").exists():
+        raise InputError(f"{out}: move {done} is journaled but frame {done} is missing; the dataset is inconsistent")
+    _start_dataset(out, rack, initial, settings, resumed)  # every check passed: only now is anything written
     run = _Collection(out, arm, journal, after_journal or (lambda event, step: None), log or (lambda msg: None),
                       CollectResult(out, 0, done, 0, resumed), state, done, last_placed_move(events, done), done)
     if pending is not None:
-        if not (frame_dir(out, run.k) / "gt.json").exists():
-            raise InputError(f"{out}: move {run.k} is journaled but frame {run.k} is missing; the dataset is "
-                             "inconsistent")
         run.say(f"resuming the move of step {run.k} ({tuple(pending['src'])} -> {tuple(pending['dst'])})")
         _do_move(run, pending)
         run.k = run.done
