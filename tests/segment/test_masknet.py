@@ -308,3 +308,28 @@ def test_ablation_bench_reuses_trained_variants_and_tabulates(tmp_path):
     for bad in ("3:1", "0:2", "5", "a:b"):
         with pytest.raises(UsageError):
             parse_layers(bad)
+
+
+def test_exported_weights_file_is_the_checkpoint_in_half_precision_and_can_start_a_fine_tune(tiny_model, pallet_frames,
+                                                                                              tmp_path):
+    import torch
+
+    from cellsight.train.masknet import WEIGHTS_FILE, slim_checkpoint, train
+
+    out, _ = tiny_model
+    full = torch.load(out / "checkpoint.pt", weights_only=False)
+    slim = torch.load(out / WEIGHTS_FILE, weights_only=False)
+    assert "opt" not in slim and slim["config"] == full["config"] and slim["epoch"] == full["epoch"]
+    for k, v in full["model"].items():
+        w = slim["model"][k]
+        assert w.shape == v.shape
+        if v.is_floating_point():
+            assert w.dtype == torch.float16
+            assert torch.allclose(w.float(), v.float(), rtol=1e-3, atol=1e-4), k
+        else:
+            assert torch.equal(w, v)
+    again = slim_checkpoint(out / "checkpoint.pt", tmp_path / "again.pt")
+    assert all(torch.equal(torch.load(again, weights_only=False)["model"][k], w) for k, w in slim["model"].items())
+    m = train(tmp_path / "ft", "lite", epochs=1, batch=1, lr0=1e-12, data_dirs=[pallet_frames],
+              init=out / WEIGHTS_FILE, log=lambda s: None)
+    assert m["config"]["input_size"] == [96, 64] and m["init"] == str(out / WEIGHTS_FILE)

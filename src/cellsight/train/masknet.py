@@ -371,6 +371,7 @@ def _export(r: _Run, model: Any, cfg: MaskNetConfig, va: InstanceDataset, n_trai
 
     onnx = r.out / "masknet.onnx"
     export_onnx(model, cfg, onnx)
+    write_weights(model, cfg, r.out / WEIGHTS_FILE, len(history) + (init_state or {}).get("epoch", 0), history)
     parity = _parity(model, cfg, onnx, va.sample(0))
     sim, init = not r.data_dirs, r.init
     metrics = {
@@ -391,6 +392,38 @@ def _export(r: _Run, model: Any, cfg: MaskNetConfig, va: InstanceDataset, n_trai
     (r.out / "metrics.json").write_text(json.dumps(metrics, indent=1) + "\n")
     write_card(r.out / "MODEL_CARD.md", metrics)
     return metrics
+
+
+#: The weights shipped beside masknet.onnx for fine-tuning (``--init`` / ``train parts --finetune``): the model's
+#: state in float16 with its config, no optimiser state (half the size of checkpoint.pt's weights).
+WEIGHTS_FILE = "masknet.pt"
+
+
+def write_weights(model: Any, cfg: MaskNetConfig, path: Path, epochs: int, history: list[dict[str, Any]]) -> Path:
+    """``path``: the model's weights (float tensors as float16) + config, loadable as an ``init`` checkpoint."""
+    import io
+
+    import torch
+
+    from cellsight.core.files import write_atomic
+
+    state = {k: v.detach().to(torch.float16) if v.is_floating_point() else v.detach()
+             for k, v in model.state_dict().items()}
+    buf = io.BytesIO()
+    torch.save({"model": state, "config": json.loads(cfg.to_json()), "epoch": epochs, "history": history}, buf)
+    return write_atomic(path, buf.getvalue())
+
+
+def slim_checkpoint(ckpt: str | Path, out: str | Path) -> Path:
+    """``masknet.pt`` (float16 weights + config) from a run's ``checkpoint.pt``, e.g. for a model trained before
+    exports wrote one."""
+    from cellsight.segment.masknet.model import build_masknet
+
+    state = _load_checkpoint(Path(ckpt))
+    cfg = MaskNetConfig.from_dict(state["config"])
+    model = build_masknet(cfg)
+    model.load_state_dict(state["model"])
+    return write_weights(model, cfg, Path(out), int(state.get("epoch", 0)), state.get("history", []))
 
 
 def _base_command(ckpt: Path) -> str | None:
