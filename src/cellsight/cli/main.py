@@ -94,6 +94,9 @@ def _register() -> None:
     from cellsight.cli import bench_all  # `bench all --quick`: every quick benchmark, one headline table
 
     bench_all.register(bench.app, lambda argv: main(argv))  # each benchmark through this module's entry, in-process
+    from cellsight.cli import bench_durability
+
+    bench_durability.register(bench.app)
     app.add_typer(bench.app, name="bench")
     app.add_typer(train.app, name="train")
     from cellsight.cli import collect  # hardware: collect ..., record
