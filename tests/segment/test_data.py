@@ -152,7 +152,8 @@ def test_presets():
     assert PALLET.class_map == {3: 0} and PALLET.names == ("camshaft",)
     assert HDD_PART_CLASSES == {i: i - 1 for i in range(1, 13)}
     assert HDD_PART_NAMES[0] == "base" and HDD_PART_NAMES[11] == "air_filter" and len(HDD_PART_NAMES) == 12
-    assert set(PRESETS) == {"pallet", "hdd-parts"}
+    assert set(PRESETS) == {"pallet", "hdd-parts", "hdd"}
+    assert PRESETS["hdd"].names[:12] == HDD_PART_NAMES and PRESETS["hdd"].names[12] == "screw"
 
 
 def test_jitter_identity_and_range():

@@ -190,3 +190,58 @@ def occupancy_finetune(
     say(f"shifted setting, held-out ({s['heldout_frames']} frames): sim only {s['sim_only_slot_accuracy']:.4f} -> "
         f"fine-tuned on {s['finetune_frames']} frames {s['finetuned_slot_accuracy']:.4f} "
         f"(target >= 0.99: {'met' if s['met'] else 'missed'}); summary in {out / 'summary.json'}")
+
+
+@app.command("disassembly-real")
+def disassembly_real(
+    images: Path = typer.Option(..., "--images", help="Folder of the labelled photos (PNG/JPEG)."),
+    labels: Path = typer.Option(..., "--labels", help="COCO instance JSON file, or a folder of YOLO .txt labels "
+                                "(class names from data.yaml or classes.txt there or up to two folders above)."),
+    model: Path = typer.Option(None, "--model", help="Parts model folder (default: the shipped rgb model)."),
+    out: Path = typer.Option(Path("bench_out/disassembly-real"), "--out", help="Folder for summary.json."),
+    conf: float = typer.Option(0.01, "--conf", min=0.0, max=1.0, help="Lowest part score kept for AP (COCO "
+                               "practice: all detections); screws are scored at the detector's own threshold."),
+    seed: int = typer.Option(0, "--seed", min=0, help="Recorded only: nothing in this benchmark is random."),
+) -> None:
+    """Parts mask / box AP per class and screw P/R/AP@0.5 on your own labelled photos (COCO or YOLO labels)."""
+    import shlex
+
+    from cellsight.bench.disassembly_real import run
+    from cellsight.cli.common import progress
+
+    summary = _summary(out)
+    argv = ["cellsight", "bench", "disassembly-real", "--images", str(images), "--labels", str(labels),
+            *(["--model", str(model)] if model is not None else []), "--out", str(out), "--conf", f"{conf:g}",
+            "--seed", str(seed)]
+    s = run(images, labels, model, conf, seed, shlex.join(argv), progress=progress)
+    write_json(s, summary)
+    _print_real(s)
+    say(f"summary in {summary}")
+
+
+def _print_real(s: dict) -> None:
+    def f(v: float | None) -> str:
+        return "  n/a" if v is None else f"{v:5.1f}"
+
+    lab = s["labels"]
+    say(f"{s['images']} labelled image(s), {lab['instances']} instance(s) ({lab['format']} labels "
+        f"{lab['source']}); parts model {s['model']['folder']} (part score >= {s['conf']:g})")
+    if lab["note"]:
+        say(f"note: {lab['note']}")
+    say(f"{'class':16s} {'labels':>6s} {'masks':>6s} {'maskAP':>6s} {'AP50':>6s} {'boxAP':>6s} {'AP50':>6s}")
+    p = s["parts"]
+    for name, e in p["per_class"].items():
+        say(f"{name:16s} {e['instances']:6d} {e['mask_instances']:6d} {f(e['mask_ap']):>6s} {f(e['mask_ap50']):>6s} "
+            f"{f(e['box_ap']):>6s} {f(e['box_ap50']):>6s}")
+    say(f"{'mean (present)':16s} {'':6s} {'':6s} {f(p['mask_ap']):>6s} {f(p['mask_ap50']):>6s} {f(p['box_ap']):>6s} "
+        f"{f(p['box_ap50']):>6s}   ({p['classes_with_mask_labels']} / {p['classes_with_labels']} classes)")
+    sc = s["screws"]
+    if sc["labelled"]:
+        pr = "n/a" if sc["precision"] is None else f"{sc['precision']:.3f}"
+        rc = "n/a" if sc["recall"] is None else f"{sc['recall']:.3f}"
+        say(f"screws: {sc['labelled']} labelled, AP@0.5 {f(sc['ap50']).strip()}, precision {pr}, recall {rc} "
+            f"(TP {sc['tp']}, FP {sc['fp']}, FN {sc['fn']} at score >= {sc['score_threshold']:g}, IoU "
+            f"{sc['iou']:g})")
+    else:
+        say(f"screws: n/a (no screw labels; {sc['fp']} detection(s))")
+    say(f"{s['ms_parts_median']} ms parts model, {s['ms_screws_median']} ms screw detector per image (median)")

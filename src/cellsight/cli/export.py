@@ -14,7 +14,8 @@ app = typer.Typer(help="Export labelled frames (instances.png + classes.png) to 
 _SRC = typer.Argument(..., help="Frame folders, or folders searched for them (camera.json + instances.png + "
                                 "classes.png).")
 _OUT = typer.Option(..., "--out", help="Output folder (images/, annotations/ or labels/, data.yaml).")
-_PRESET = typer.Option("pallet", "--preset", help="Class set: pallet (camshaft) or hdd-parts (12 part classes).")
+_PRESET = typer.Option("pallet", "--preset", help="Class set: pallet (camshaft), hdd-parts (12 part classes) or "
+                       "hdd (12 part classes + screw).")
 _MIN_PIXELS = typer.Option(50, "--min-pixels", min=1, help="Drop instances with fewer visible pixels.")
 _VAL = typer.Option(0.2, "--val-fraction", min=0.0, max=0.95, help="Share of scenes (parent folders) held out.")
 _SEED = typer.Option(0, "--seed", min=0, help="Seed of the train/val split.")

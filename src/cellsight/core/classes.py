@@ -1,7 +1,9 @@
 """Class taxonomies shared by the simulator, the models, the exporters and the cells (one neutral place).
 
 HDD: the 12 part classes of the HDD paper's taxonomy (ids as the simulator labels them in classes.png), plus the screw
-and table labels. A ``ClassPreset`` maps label ids to a model's contiguous 0-based classes.
+and table labels. A ``ClassPreset`` maps label ids to a model's contiguous 0-based classes: ``pallet`` (camshafts),
+``hdd-parts`` (the 12 part classes, what the parts model predicts) and ``hdd`` (the 12 parts plus the screw, for
+exports that carry every HDD label: ``cellsight export coco|yolo --preset hdd``).
 """
 
 from __future__ import annotations
@@ -43,6 +45,10 @@ PALLET_CLASSES = {3: 0}
 PALLET_NAMES = ("camshaft",)
 HDD_PART_CLASSES = {cid: i for i, cid in enumerate(sorted(PART_CLASSES))}
 HDD_PART_NAMES = tuple(PART_CLASSES[cid] for cid in sorted(PART_CLASSES))
+#: The parts (indices 0-11, as hdd-parts) and the screw (index 12).
+HDD_ALL_CLASSES = {**HDD_PART_CLASSES, SCREW_CLASS: len(HDD_PART_CLASSES)}
+HDD_ALL_NAMES = (*HDD_PART_NAMES, CLASSES[SCREW_CLASS])
 PALLET = ClassPreset("pallet", PALLET_CLASSES, PALLET_NAMES)
 HDD_PARTS = ClassPreset("hdd-parts", HDD_PART_CLASSES, HDD_PART_NAMES)
-PRESETS = {p.name: p for p in (PALLET, HDD_PARTS)}
+HDD = ClassPreset("hdd", HDD_ALL_CLASSES, HDD_ALL_NAMES)
+PRESETS = {p.name: p for p in (PALLET, HDD_PARTS, HDD)}
