@@ -15,6 +15,7 @@ Each kill point is seeded (``--seed``); the summary lists them with what was on 
 
 from __future__ import annotations
 
+import functools
 import json
 import os
 import signal
@@ -50,11 +51,18 @@ def _run(args: Sequence[str | Path], timeout: float = 900) -> float:
     return time.perf_counter() - t
 
 
-def _kill_at(args: Sequence[str | Path], after_s: float) -> bool:
-    """Start a cellsight command and SIGKILL it ``after_s`` seconds later; True when it was killed (False: it had
-    already finished)."""
+def _kill_at(args: Sequence[str | Path], after_s: float, progress: Callable[[], int] | None = None,
+             events: int = 0) -> bool:
+    """Start a cellsight command and SIGKILL it ``after_s`` seconds later, counted from the moment ``progress()``
+    first reaches ``events`` (from the start without ``progress``); True when it was killed (False: it had already
+    finished)."""
     p = subprocess.Popen(_argv(args), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
+        if progress is not None:
+            while progress() < events:
+                if p.poll() is not None:
+                    return False
+                time.sleep(0.005)
         p.wait(timeout=after_s)
         return False
     except subprocess.TimeoutExpired:
@@ -116,27 +124,43 @@ def _left_temp(out: Path) -> list[str]:
     return [str(p.relative_to(out)) for p in out.rglob("*") if p.name.endswith(".tmp")]
 
 
+def _collect_progress(out: Path) -> int:
+    """Journal lines plus frame folders written so far: a count that only grows during a collect run."""
+    try:
+        lines = (out / "journal.jsonl").read_bytes().count(b"\n")
+    except OSError:
+        lines = 0
+    frames = out / "frames"
+    return lines + (sum(1 for _ in frames.glob("[0-9]*")) if frames.is_dir() else 0)
+
+
 def collect_kills(out: Path, kills: int, seed: int, steps: int, log: Callable[[str], None]) -> dict[str, Any]:
+    """Each kill point: a seeded event of the run (a journal line or a frame appearing) and a seeded delay after it,
+    up to the reference run's mean time between events, so the points spread over the run whatever the load."""
     state = out / "state.json"
     _run(["collect", "random-state", "--tubes", "8", "--seed", seed, "--out", state])
     args = ["collect", "rearrange", "--initial", state, "--steps", steps, "--depth-only", "--seed", seed]
     wall = _run([*args, "--out", out / "reference"])
     ref = _dataset_bytes(out / "reference")
+    n_events = _collect_progress(out / "reference")
+    gap = max(wall - _startup_s(), 0.1) / max(n_events, 1)
     rng = np.random.default_rng([seed, 9])
     rows = []
-    for k, t in enumerate(_kill_times(rng, kills, wall, _startup_s())):
+    for k in range(kills):
+        event, delay = int(rng.integers(n_events)), float(rng.uniform(0, gap))
         ds = out / f"kill_{k:02d}"
-        killed = _kill_at([*args, "--out", ds], t)
+        killed = _kill_at([*args, "--out", ds], delay, functools.partial(_collect_progress, ds), event)
         frames, problems = _frames_on_disk(ds)
         problems += _journal_problems(ds / "journal.jsonl")
         _run([*args, "--out", ds])  # the same command resumes
         same = _dataset_bytes(ds) == ref
         left = _left_temp(ds)
-        rows.append({"kill_s": round(t, 2), "killed": killed, "frames_at_kill": len(frames),
+        rows.append({"after_event": event, "delay_s": round(delay, 3), "killed": killed, "frames_at_kill": len(frames),
                      "half_written": problems, "same_as_uninterrupted": same, "temp_files_left": left})
-        log(f"collect kill {k + 1}/{kills} at {t:.1f} s: {len(frames)} frames on disk, "
-            f"{'whole' if not problems else problems}; resumed {'identical' if same else 'DIFFERENT'}")
-    return {"reference_s": round(wall, 1), "steps": steps, "frames": len(ref) // 2, "points": rows}
+        log(f"collect kill {k + 1}/{kills} {delay:.2f} s after event {event} of {n_events}: {len(frames)} frames on "
+            f"disk, {'whole' if not problems else problems}; resumed {'identical' if same else 'DIFFERENT'}")
+    return {"reference_s": round(wall, 1), "steps": steps, "frames": len(ref) // 2, "events": n_events,
+            "points": rows}
 
 
 # --- analyze ---------------------------------------------------------------------------------------------------
