@@ -175,8 +175,8 @@ def parts(
     out: Path = typer.Option(None, "--out", help="Folder for masknet.onnx, the card and data/ "
                              "(default models_out/parts_VARIANT)."),
     drives: int = typer.Option(1000, "--drives", min=2, help="Simulated training drives (one frame each)."),
-    epochs: int = typer.Option(28, "--epochs", min=1),
-    batch: int = typer.Option(8, "--batch", min=1),
+    epochs: int | None = typer.Option(None, "--epochs", min=1, help="Epochs (default 28; 30 with --finetune)."),
+    batch: int = typer.Option(8, "--batch", min=1, help="Batch (with --finetune: at most 4)."),
     size: str = typer.Option("512x384", "--size", help="Model input (and training render) size WxH, multiples "
                              "of 32."),
     render_size: str = typer.Option(None, "--render-size", help="Render the drives at WxH instead of --size "
@@ -193,11 +193,35 @@ def parts(
                                  "FLOPs per step on a CPU) | vit (MaskNet's ViT + URD branches)."),
     appearance: str = typer.Option("randomised", "--appearance", help="Look of the simulated drives: randomised "
                                    "(domain randomisation) | classic (the shipped models' data)."),
+    finetune: Path = typer.Option(None, "--finetune", help="Fine-tune on your own labelled photos instead: a COCO "
+                                  "export folder (annotations/ + images/), a COCO JSON file or a YOLO labels folder "
+                                  "(docs/disassembly.md)."),
+    images: Path = typer.Option(None, "--images", help="--finetune: the photos' folder (default: beside the labels)."),
+    init: Path = typer.Option(None, "--init", help="--finetune: start from this checkpoint.pt / masknet.pt (default: "
+                              "the shipped rgb model's masknet.pt)."),
+    lr0: float = typer.Option(None, "--lr0", min=1e-6, help="--finetune: peak learning rate (default 0.002)."),
 ) -> None:
     """MaskNet for the 12 HDD part classes on simulated drives (5 training brands; 2 brands and bent lids held
-    out for `bench disassembly-parts`); bounded by --epochs (about an hour on 2 cores for the rgb defaults)."""
-    from cellsight.train.parts import check_variant
+    out for `bench disassembly-parts`); bounded by --epochs (about an hour on 2 cores for the rgb defaults). With
+    --finetune: the shipped model fine-tuned on a few dozen labelled photos of your drives (minutes)."""
+    from cellsight.train.parts import FINETUNE_EPOCHS, FINETUNE_LR0, check_variant
 
+    if finetune is not None:
+        if variant != "rgb":
+            raise UsageError("--finetune continues the rgb model (plain photos); leave out --variant")
+        _need_torch()
+        from cellsight.train.parts import finetune as run_finetune
+
+        out = out or Path("models_out/parts_rgb_finetuned")
+        m = run_finetune(out, finetune, images, init, epochs or FINETUNE_EPOCHS, min(batch, 4), lr0 or FINETUNE_LR0,
+                         seed, progress=progress, log=say, command=command_line())
+        last = m["history"][-1]
+        say(f"wrote {out}/masknet.onnx, fine-tuned on {m['finetune']['frames']} photos in {m['train_s'] / 60:.1f} min: "
+            f"validation F1 {last['val_f1']:.3f}, mean mask IoU {last['val_mean_iou']:.3f}; use it with --model {out}")
+        return
+    if images is not None or init is not None or lr0 is not None:
+        raise UsageError("--images, --init and --lr0 go with --finetune")
+    epochs = epochs or 28
     check_variant(variant)
     _check_train_appearance(appearance)
     out = out or Path(f"models_out/parts_{variant}")

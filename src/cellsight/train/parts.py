@@ -200,3 +200,127 @@ def write_parts_card(path: Path, m: dict[str, Any]) -> None:
 - **ONNX parity** with PyTorch: max abs difference {m['onnx_torch_max_abs_diff']:.2e}.
 - **Limits**: simulated drives only; not evaluated on real images.
 """)
+
+
+#: Fine-tuning on a user's labelled photos (``cellsight train parts --finetune``): fewer, gentler steps than training.
+FINETUNE_EPOCHS = 30
+FINETUNE_LR0 = 0.002
+
+
+def label_sets(source: str | Path, images: str | Path | None = None) -> list[tuple[Path, Path]]:
+    """(labels, images folder) pairs of a fine-tuning source: a COCO export folder (``annotations/instances_<split>
+    .json`` with ``images/<split>/``, as ``cellsight export coco`` writes it), a COCO JSON file (its images in
+    ``images``, else beside it) or a YOLO labels folder (``images`` required)."""
+    from cellsight.core.errors import InputError
+
+    src = Path(source)
+    if src.is_dir() and (src / "annotations").is_dir():
+        pairs = []
+        for js in sorted((src / "annotations").glob("*.json")):
+            split = js.stem.removeprefix("instances_")
+            folder = Path(images) if images else next(
+                (d for d in (src / "images" / split, src / "images", src) if d.is_dir()), src)
+            pairs.append((js, folder))
+        if not pairs:
+            raise InputError(f"{src / 'annotations'}: no COCO JSON file")
+        return pairs
+    if src.is_file():
+        return [(src, Path(images) if images else src.parent)]
+    if src.is_dir():
+        if images is None:
+            raise UsageError(f"{src}: a folder of YOLO labels needs --images (the photos' folder)")
+        return [(src, Path(images))]
+    raise InputError(f"{src}: no such label file or folder (--finetune)")
+
+
+def frames_from_labels(source: str | Path, out: str | Path, images: str | Path | None = None
+                       ) -> tuple[list[Path], dict[str, int]]:
+    """Write each labelled photo of ``source`` as a labelled frame folder under ``out`` (rgb.png, a nominal
+    camera.json, instances.png, classes.png with our taxonomy ids), the way the training data reads simulated drives.
+    Box-only instances carry no mask and are left out; photos left with no mask are skipped. Returns (frame
+    folders, counts)."""
+    import cv2
+    import numpy as np
+
+    from cellsight.cells.disassembly.photo import check_photo, read_photo
+    from cellsight.core.camera import CameraIntrinsics
+    from cellsight.core.errors import InputError
+    from cellsight.core.files import write_atomic, write_image
+    from cellsight.io.labels import read_labels
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    frames, counts = [], {"photos": 0, "instances": 0, "box_only": 0, "skipped_photos": 0}
+    for labels, folder in label_sets(source, images):
+        for im in read_labels(labels, folder, check_photo).images:
+            counts["photos"] += 1
+            keep = [k for k in range(len(im)) if im.rles[k] is not None and not im.crowd[k]]
+            counts["box_only"] += int((~im.has_mask).sum())
+            if not keep:
+                counts["skipped_photos"] += 1
+                continue
+            masks = im.masks()
+            inst = np.zeros((im.height, im.width), np.uint16)
+            cls = np.zeros((im.height, im.width), np.uint16)
+            for n, k in enumerate(sorted(keep, key=lambda k: -int(masks[k].sum())), start=1):  # small ones on top
+                inst[masks[k]] = n
+                cls[masks[k]] = int(im.class_ids[k])
+            counts["instances"] += len(keep)
+            d = out / f"{len(frames):05d}_{Path(im.name).stem[:60]}"
+            d.mkdir(parents=True, exist_ok=True)
+            rgb = read_photo(im.path)
+            if rgb.shape[:2] != (im.height, im.width):
+                raise InputError(f"{im.path}: {rgb.shape[1]}x{rgb.shape[0]} but its labels say "
+                                 f"{im.width}x{im.height}")
+            f = float(max(im.width, im.height))  # nominal: a photo has no calibration; only the RGB is used
+            K = CameraIntrinsics(im.width, im.height, f, f, (im.width - 1) / 2, (im.height - 1) / 2)
+            write_atomic(d / "camera.json", json.dumps({**K.to_dict(), "depth_scale": 0.0001}, indent=1) + "\n")
+            write_image(d / "rgb.png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+            write_image(d / "instances.png", inst)
+            write_image(d / "classes.png", cls)
+            frames.append(d)
+    if len(frames) < 2:
+        raise InputError(f"{source}: {len(frames)} photo(s) with part masks; fine-tuning needs at least 2 (one "
+                         "validates)")
+    return frames, counts
+
+
+def default_init() -> Path:
+    """The shipped rgb parts model's weights (``masknet.pt``), the start of a fine-tune."""
+    from cellsight.cells.disassembly.parts import MODELS_DIR
+    from cellsight.core.errors import InputError
+    from cellsight.train.masknet import WEIGHTS_FILE
+
+    p = MODELS_DIR / "parts_rgb" / WEIGHTS_FILE
+    if not p.is_file():
+        raise InputError(f"{p}: the shipped parts model has no weights to fine-tune; pass --init CHECKPOINT "
+                         "(a checkpoint.pt or masknet.pt of `cellsight train parts`)")
+    return p
+
+
+def finetune(out_dir: str | Path, source: str | Path, images: str | Path | None = None, init: str | Path | None = None,
+             epochs: int = FINETUNE_EPOCHS, batch: int = 4, lr0: float = FINETUNE_LR0, seed: int = 0,
+             progress: Callable | None = None, log: Callable = print, command: str | None = None) -> dict[str, Any]:
+    """Fine-tune a parts model (default: the shipped rgb one) on a user's labelled photos (``label_sets``): the
+    photos become labelled frame folders in ``out_dir/finetune_data`` (the last 10 % validate), then MaskNet
+    continues from ``init``'s weights and configuration with a fresh optimiser. Writes the model folder as
+    ``train`` does; returns the metrics (with a ``finetune`` entry)."""
+    from cellsight.train.masknet import train as train_masknet
+
+    init_path = Path(init) if init else default_init()
+    out = Path(out_dir)
+    data = out / "finetune_data"
+    if data.exists():  # the photos are converted afresh each run: the labels may have changed
+        import shutil
+
+        shutil.rmtree(data)
+    t0 = time.time()
+    frames, counts = frames_from_labels(source, data, images)
+    log(f"{len(frames)} labelled photos ({counts['instances']} part masks; {counts['box_only']} box-only instances "
+        f"and {counts['skipped_photos']} photos without masks left out) in {time.time() - t0:.0f} s")
+    m = train_masknet(out, "lite", epochs=epochs, batch=batch, lr0=lr0, seed=seed, data_dirs=[data],
+                      preset=HDD_PARTS, init=init_path, progress=progress, log=log, command=command)
+    m["finetune"] = {"source": str(source), "images": str(images) if images else None, **counts,
+                     "frames": len(frames)}
+    (out / "metrics.json").write_text(json.dumps(m, indent=1) + "\n")
+    return m
