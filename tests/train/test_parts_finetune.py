@@ -124,3 +124,42 @@ def test_finetune_bad_inputs_are_one_line_errors(photos, init, tmp_path, capsys)
     rc, e = err(["train", "parts", "--finetune", str(tmp_path / "boxes.json"), "--images",
                  str(photos / "coco" / "images" / "train"), "--init", str(init), "--out", str(tmp_path / "o")])
     assert rc == 3 and "at least 2" in e[0]
+
+
+def test_onnx_weights_back_into_pytorch_reproduce_the_export(photos, init, tmp_path):
+    """A model shipped as ONNX only (BatchNorm folded into its convolutions) is rebuilt in PyTorch: eval outputs
+    match onnxruntime, and the rebuilt weights can start a fine-tune."""
+    import onnxruntime as ort
+    import torch
+
+    from cellsight.core.classes import HDD_PARTS
+    from cellsight.core.errors import InputError
+    from cellsight.io.labelled import find_frames
+    from cellsight.segment.data import InstanceDataset
+    from cellsight.train.masknet import to_batch
+    from cellsight.train.masknet_onnx import masknet_from_onnx, weights_from_onnx
+
+    folder = init.parent
+    ds = InstanceDataset(find_frames(photos / "drives"), HDD_PARTS.class_map, size=(128, 96), augment=False)
+    samples = [ds.sample(i) for i in range(len(ds))]
+    model, cfg = masknet_from_onnx(folder, samples)
+    sess = ort.InferenceSession(str(folder / "masknet.onnx"), providers=["CPUExecutionProvider"])
+    for s in samples:
+        rgb, xyz, _ = to_batch([s], cfg)
+        with torch.no_grad():
+            ours = [o.numpy() for o in model(rgb, xyz)]
+        theirs = sess.run(None, {"rgb": rgb.numpy()})
+        for a, b in zip(ours, theirs, strict=True):
+            np.testing.assert_allclose(a, b, rtol=1e-3, atol=1e-3)
+    # the BatchNorm statistics come from the data: in training mode the function stays close to the export
+    bns = [m for m in model.modules() if isinstance(m, torch.nn.BatchNorm2d)]
+    assert bns and all(float(b.running_var.min()) > 0 for b in bns)
+    pt = weights_from_onnx(folder, samples, tmp_path / "rebuilt.pt")
+    assert set(torch.load(pt, weights_only=False)["model"]) == set(model.state_dict())
+    with pytest.raises(InputError):
+        masknet_from_onnx(tmp_path, samples)  # no masknet.json
+    (tmp_path / "bad").mkdir()
+    (tmp_path / "bad" / "masknet.json").write_text((folder / "masknet.json").read_text())
+    (tmp_path / "bad" / "masknet.onnx").write_bytes(b"not onnx")
+    with pytest.raises(InputError, match="not a loadable ONNX"):
+        masknet_from_onnx(tmp_path / "bad", samples)
