@@ -227,3 +227,69 @@ def test_register_features_removes_a_scans_cast():
     np.testing.assert_array_equal(register_features(one, P, on), one)
     np.testing.assert_array_equal(register_features(scan, P[:0], on), scan)  # an empty library
     np.testing.assert_array_equal(register_features(scan, P), scan)  # off by default
+
+
+def test_register_features_leaves_a_small_cast_alone():
+    """A cast whose colour part lies below ``min_chroma_cast`` (what default light gives: exposure, a little
+    white-balance noise) leaves the scan's features exactly as they are; the same scan under a lamp whose colour
+    moves log(R / G) by more is registered."""
+    from dataclasses import replace
+
+    from cellsight.cells.tuberack.features import register_features, scan_cast
+    from cellsight.recognize.register import RegisterConfig
+
+    cfg = RegisterConfig(enabled=True)
+    types = np.array([[[0.55, 0.015, 0.02]] * 2, [[0.02, 0.26, 0.065]] * 2, [[0.8, 0.67, 0.06]] * 2])
+    geo = [(15.6, 55.0, 0.2), (15.2, 31.0, 2.4), (18.0, 30.0, 0.2)]
+    P = np.concatenate([_vectors(types[i:i + 1], geo[i]) for i in range(3)])
+    pick = np.array([0, 1, 2, 1, 2, 0, 1, 1, 2, 0, 2, 1])
+    # Exposure 0.7 and a 10 % red gain: |log(R / G)| = 0.095 < 0.2, so not registered, though the cast is large
+    # in lightness (log 0.7 = -0.36).
+    small = np.array([1.1, 1.0, 1.0]) * 0.7
+    scan = np.concatenate([_vectors(types[i:i + 1] * small, geo[i]) for i in pick])
+    assert np.linalg.norm(scan - P[pick], axis=1).max() > 1  # the scan does lie off its types
+    np.testing.assert_array_equal(register_features(scan, P, cfg), scan)
+    np.testing.assert_array_equal(scan_cast(scan, P, cfg), 0.0)
+    # The estimate itself sees the cast: ungated, it corrects the exposure (log 0.7) and the red.
+    c = scan_cast(scan, P, replace(cfg, min_chroma_cast=0.0))
+    assert abs(c[0] + np.log(1.1)) < 0.05 and abs(c[1]) < 0.05 and abs(c[2] + np.log(0.7) + np.log(1.1) / 3) < 0.05
+    # A 3300 K-like lamp: R / G x 1.5, B / G x 0.6 (|cast| ~ 0.66): registered onto the types.
+    warm = np.array([1.5, 1.0, 0.6]) * 0.7
+    scan = np.concatenate([_vectors(types[i:i + 1] * warm, geo[i]) for i in pick])
+    assert (np.linalg.norm(scan - P[pick], axis=1)[pick != 0] > 13).all()  # no green or yellow would match
+    assert np.hypot(*scan_cast(scan, P, cfg)[:2]) > 0.5
+    assert np.linalg.norm(register_features(scan, P, cfg) - P[pick], axis=1).max() < 5
+
+
+def test_register_scan_applies_a_cast_only_when_it_matches_more_tubes():
+    """``register_scan``: a large cast that brings the scan's tubes onto their types is removed, and the correction
+    returned; the same cast is left in place (features unchanged, zeros returned) when it would not match enough
+    more tubes (here: a required gain of more than the whole scan)."""
+    from dataclasses import replace
+
+    from cellsight.cells.tuberack.features import register_features, register_scan, scan_cast
+    from cellsight.recognize.register import RegisterConfig
+
+    cfg = RegisterConfig(enabled=True)
+    types = np.array([[[0.55, 0.015, 0.02]] * 2, [[0.02, 0.26, 0.065]] * 2, [[0.8, 0.67, 0.06]] * 2])
+    geo = [(15.6, 55.0, 0.2), (15.2, 31.0, 2.4), (18.0, 30.0, 0.2)]
+    P = np.concatenate([_vectors(types[i:i + 1], geo[i]) for i in range(3)])
+    spreads = np.zeros(3)
+    pick = np.array([0, 1, 2, 1, 2, 0, 1, 1, 2, 0, 2, 1])
+    scan = np.concatenate([_vectors(types[i:i + 1] * np.array([1.5, 1.0, 0.6]) * 0.7, geo[i]) for i in pick])
+    Fr, c = register_scan(scan, P, spreads, cfg)
+    np.testing.assert_array_equal(c, scan_cast(scan, P, cfg))
+    np.testing.assert_array_equal(Fr, register_features(scan, P, cfg, c))
+    assert np.linalg.norm(Fr - P[pick], axis=1).max() < 5
+    F0, c0 = register_scan(scan, P, spreads, replace(cfg, min_matched_gain=1.01))
+    np.testing.assert_array_equal(F0, scan)
+    np.testing.assert_array_equal(c0, 0.0)
+    F1, c1 = register_scan(P[pick], P, spreads, cfg)  # no cast at all: unchanged
+    np.testing.assert_array_equal(F1, P[pick])
+    np.testing.assert_array_equal(c1, 0.0)
+    F2, c2 = register_scan(scan, P[:0], spreads[:0], cfg)  # an empty library
+    np.testing.assert_array_equal(F2, scan)
+    np.testing.assert_array_equal(c2, 0.0)
+    F3, c3 = register_scan(scan, P, spreads)  # off by default
+    np.testing.assert_array_equal(F3, scan)
+    np.testing.assert_array_equal(c3, 0.0)

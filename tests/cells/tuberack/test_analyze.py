@@ -55,6 +55,9 @@ def test_two_scans_grow_the_library(scans, tmp_path):
             if s["occupied"]:
                 assert {"cap_diameter_mm", "type_id", "type_name", "new_type"} <= set(s)
                 assert 13.5 < s["cap_diameter_mm"] < 19.5
+    # The registration is off by default: neither scan was corrected, and the result says so.
+    for r in (ra, rb):
+        assert r["colour_correction"] == {"applied": False, "log_rg_bg_lightness": [0.0, 0.0, 0.0]}
 
 
 def test_global_view_only_and_cli(scans, tmp_path, capsys):

@@ -18,7 +18,7 @@ from cellsight.cells.tuberack.features import (
     cap_features,
     clipped_fraction,
     plate_colour,
-    register_features,
+    register_scan,
     view_gains,
 )
 from cellsight.cells.tuberack.occupancy import empty_result
@@ -39,8 +39,8 @@ class AnalyzeConfig:
     caps: CapConfig = field(default_factory=CapConfig)
     views_per_slot: int = 3  # local views each cap is measured in (the least occluded, least clipped one is kept)
     openset: OpenSetConfig = field(default_factory=OpenSetConfig)
-    # The scan's colour cast against the library, removed before matching when enabled (``recognize.register``;
-    # off by default).
+    # The scan's colour cast against the library, removed before matching when enabled and significant
+    # (``recognize.register.RegisterConfig``: off by default; result["colour_correction"] says what was applied).
     register: RegisterConfig = field(default_factory=RegisterConfig)
 
 
@@ -126,11 +126,14 @@ def measure_caps(g: RGBDFrame, views: list[tuple[str, RGBDFrame]], rack: RackMod
 
 
 def _record_types(library: TypeLibrary, keys: list[tuple[int, int]], F: np.ndarray, scan_id: str,
-                  config: AnalyzeConfig) -> tuple[dict[tuple[int, int], int | None], set[int], dict[int, str | None]]:
+                  config: AnalyzeConfig
+                  ) -> tuple[dict[tuple[int, int], int | None], set[int], dict[int, str | None], np.ndarray]:
     """Open-set assignment of the features ``F`` (one row per slot in ``keys``) against the library, inside the one
     transaction that records them (concurrent scans are serialised and see each other's types): (type id per
-    slot, ids of the types this scan created, names of all types)."""
+    slot, ids of the types this scan created, names of all types, the colour correction applied: log(R / G),
+    log(B / G), log lightness added, zeros when none; ``features.scan_cast``)."""
     library.check_features(FEATURE_VERSION)
+    cast = np.zeros(3)  # set by ``match``: the colour correction applied to this scan (zeros: none)
     ids: dict[tuple[int, int], int | None] = {k: None for k in keys}
     new_ids: set[int] = set()
 
@@ -138,15 +141,16 @@ def _record_types(library: TypeLibrary, keys: list[tuple[int, int]], F: np.ndarr
         known = [t for t in types if t.prototype.size == F.shape[1]]
         P = np.array([t.prototype for t in known]).reshape(len(known), F.shape[1])
         # The scan's tubes are recorded in the library's colour frame, the cast they came with removed.
-        Fr = register_features(F, P, config.register)
-        j, groups = assign(Fr, P, np.array([t.spread for t in known]), config.openset)
+        spreads = np.array([t.spread for t in known])
+        Fr, cast[:] = register_scan(F, P, spreads, config.register, config.openset)
+        j, groups = assign(Fr, P, spreads, config.openset)
         return [Observation(k[0], k[1], Fr[i], type_id=known[j[i]].id if j[i] >= 0 else None, group=int(groups[i]))
                 for i, k in enumerate(keys)]
 
     if keys:
         recorded, new_ids = library.match_and_record(scan_id, match)
         ids = dict(recorded)
-    return ids, new_ids, {t.id: t.name for t in library.types()}
+    return ids, new_ids, {t.id: t.name for t in library.types()}, cast
 
 
 def _untrusted(result: dict[str, Any], occ: Any, rack: RackModel) -> bool:
@@ -193,13 +197,14 @@ def analyze_scan(path: str | os.PathLike[str], rack: RackModel,
     ids: dict[tuple[int, int], int | None] = {k: None for k in keys}
     new_ids: set[int] = set()
     names: dict[int, str | None] = {}
+    cast = np.zeros(3)
     if library is not None:
         sid = scan_id or str(Path(path).resolve())
         if isinstance(library, TypeLibrary):
-            ids, new_ids, names = _record_types(library, keys, F, sid, config)
+            ids, new_ids, names, cast = _record_types(library, keys, F, sid, config)
         else:
             with TypeLibrary(library) as lib:
-                ids, new_ids, names = _record_types(lib, keys, F, sid, config)
+                ids, new_ids, names, cast = _record_types(lib, keys, F, sid, config)
     for s in result["slots"]:
         k = (s["row"], s["col"])
         if k in caps:
@@ -214,4 +219,7 @@ def analyze_scan(path: str | os.PathLike[str], rack: RackModel,
     result["timing_ms"]["total"] = round(1000 * (time.perf_counter() - t0), 2)
     result["local_views"] = len(views)
     result["caps_found"] = len(caps)
+    if library is not None:  # the scan's colour cast against the library that was removed before matching
+        result["colour_correction"] = {"applied": bool(cast.any()),
+                                       "log_rg_bg_lightness": [round(float(x), 4) for x in cast]}
     return result

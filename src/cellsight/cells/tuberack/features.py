@@ -28,8 +28,13 @@ per-view plate correction is applied at half strength (``view_gains``).
 
 Under other light (the tube-types benchmark's ``--appearance shifted``: lamps of 3300-5000 K or 8000-11000 K, other
 exposure, white balance and tone curve) a known type's hue moves between scans by more than the match limit. Before
-matching, ``register_features`` can remove the scan's colour cast against the library (off by default, see
-``recognize.register.RegisterConfig``): in ``registration_space`` (log
+matching, ``register_scan`` can remove (opt-in, off by default: on the benchmark's seed 930000 it cost the default
+row 0.3 / 3.1 points, worst cells 96.9 / 78.3 %) the scan's colour cast against the library when significant: its
+colour part at least ``RegisterConfig.min_chroma_cast`` (~3x what the estimate gives under default light) and the
+corrected scan matching at least ``min_matched_gain`` of its tubes more, so a default scan is left as it is (see
+``recognize.register.RegisterConfig``). On the calibration seeds' full Table III protocol (offline replay) the shifted
+rows went from 52.4 / 94.0 % (940000) and 49.7 / 94.6 % (945000) matching / new-type to 79.5 / 90.7 % and
+85.2 / 90.1 %, the default row of 940000 unchanged (99.9 / 100 %). The correction: in ``registration_space`` (log
 chromaticity and log lightness, where a per-channel gain is one shift for every cap) ``recognize.register`` finds
 the shift that puts the scan's tubes on the library's prototypes, and the gain it stands for is applied to each
 cap's colour (``feature_colours`` inverts ``colour_stats``; ``with_gain``). The vector itself is unchanged.
@@ -46,6 +51,7 @@ from cellsight.core.frame import RGBDFrame
 from cellsight.core.geometry import transform_points
 from cellsight.core.rack import RackModel
 from cellsight.core.transforms import invert
+from cellsight.recognize.openset import OpenSetConfig, match_known
 from cellsight.recognize.register import RegisterConfig, estimate_cast
 
 FEATURE_VERSION = "cap-v3"
@@ -245,17 +251,50 @@ def with_gain(F: np.ndarray, gain: np.ndarray) -> np.ndarray:
     return out
 
 
-def register_features(F: np.ndarray, prototypes: np.ndarray, config: RegisterConfig = RegisterConfig()) -> np.ndarray:
-    """The scan's features F (N, len(NAMES)) with its colour cast against the library's ``prototypes`` (M,
-    len(NAMES)) removed (``recognize.register.estimate_cast`` in ``registration_space``), as float32; F itself
-    when no cast can be estimated (an empty library, one known type, a scan without known types)."""
+def scan_cast(F: np.ndarray, prototypes: np.ndarray, config: RegisterConfig = RegisterConfig()) -> np.ndarray:
+    """The correction (3,) float64 that ``register_features`` applies to the scan's features F (N, len(NAMES)) against
+    the library's ``prototypes`` (M, len(NAMES)): log(R / G), log(B / G) and log lightness to add (minus the scan's
+    cast; ``recognize.register.estimate_cast`` in ``registration_space``). Zeros when disabled, when no cast can be
+    estimated (an empty library, one known type, a scan without known types) or when its colour part
+    |(log R / G, log B / G)| is below ``config.min_chroma_cast`` (the noise of the estimate under the light the
+    features were calibrated on: a change of exposure alone never triggers it)."""
     F = np.asarray(F, np.float32).reshape(-1, len(NAMES))
     if not config.enabled:
-        return F
+        return np.zeros(3)
     P = np.asarray(prototypes, np.float32).reshape(-1, len(NAMES))
     c = estimate_cast(registration_space(F), registration_space(P), CAST_BASIS, config)
+    return c if np.hypot(c[0], c[1]) >= config.min_chroma_cast else np.zeros(3)
+
+
+def register_features(F: np.ndarray, prototypes: np.ndarray, config: RegisterConfig = RegisterConfig(),
+                      cast: np.ndarray | None = None) -> np.ndarray:
+    """The scan's features F (N, len(NAMES)) with its colour cast against the library's ``prototypes`` (M,
+    len(NAMES)) removed, as float32: ``cast`` (the correction of ``scan_cast``, computed here when None) applied
+    as a per-channel gain; F itself when that correction is zero."""
+    F = np.asarray(F, np.float32).reshape(-1, len(NAMES))
+    c = scan_cast(F, prototypes, config) if cast is None else np.asarray(cast, np.float64)
     if not c.any():
         return F
     a, b, light = c
     lg = light - (a + b) / 3.0  # the green gain's log: the mean of the three logs moves by ``light``
     return with_gain(F, np.exp([a + lg, lg, b + lg]))
+
+
+def register_scan(F: np.ndarray, prototypes: np.ndarray, spreads: np.ndarray, config: RegisterConfig = RegisterConfig(),
+                  openset: OpenSetConfig = OpenSetConfig()) -> tuple[np.ndarray, np.ndarray]:
+    """(features (N, len(NAMES)) float32 to match, the correction (3,) applied): the scan's features F with its
+    colour cast removed (``scan_cast``, ``register_features``) when the corrected features match at least
+    ``config.min_matched_gain`` x N more tubes than F does against the library's ``prototypes`` (M, len(NAMES))
+    with their ``spreads`` (M,) under ``openset``'s limits; otherwise F itself and zeros. Under the light the
+    features were calibrated on, a spurious cast (a look-alike pulled onto its twin) matches no more tubes."""
+    F = np.asarray(F, np.float32).reshape(-1, len(NAMES))
+    c = scan_cast(F, prototypes, config)
+    if not c.any():
+        return F, c
+    P = np.asarray(prototypes, np.float32).reshape(-1, len(NAMES))
+    Fr = register_features(F, P, config, c)
+    n0 = int((match_known(F, P, spreads, openset)[0] >= 0).sum())
+    n1 = int((match_known(Fr, P, spreads, openset)[0] >= 0).sum())
+    if n1 - n0 < config.min_matched_gain * len(F):
+        return F, np.zeros(3)
+    return Fr, c
