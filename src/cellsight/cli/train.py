@@ -197,9 +197,10 @@ def parts(
                                   "export folder (annotations/ + images/), a COCO JSON file or a YOLO labels folder "
                                   "(docs/disassembly.md)."),
     images: Path = typer.Option(None, "--images", help="--finetune: the photos' folder (default: beside the labels)."),
-    init: Path = typer.Option(None, "--init", help="--finetune: start from this checkpoint.pt / masknet.pt (default: "
-                              "the shipped rgb model's masknet.pt)."),
-    lr0: float = typer.Option(None, "--lr0", min=1e-6, help="--finetune: peak learning rate (default 0.002)."),
+    init: Path = typer.Option(None, "--init", help="Start from this checkpoint.pt / masknet.pt (its config) with a "
+                              "fresh optimiser; with --finetune the default is the shipped rgb model's masknet.pt."),
+    lr0: float = typer.Option(None, "--lr0", min=1e-6, help="Peak learning rate (default 0.01; 0.002 with "
+                              "--finetune)."),
 ) -> None:
     """MaskNet for the 12 HDD part classes on simulated drives (5 training brands; 2 brands and bent lids held
     out for `bench disassembly-parts`); bounded by --epochs (about an hour on 2 cores for the rgb defaults). With
@@ -219,8 +220,8 @@ def parts(
         say(f"wrote {out}/masknet.onnx, fine-tuned on {m['finetune']['frames']} photos in {m['train_s'] / 60:.1f} min: "
             f"validation F1 {last['val_f1']:.3f}, mean mask IoU {last['val_mean_iou']:.3f}; use it with --model {out}")
         return
-    if images is not None or init is not None or lr0 is not None:
-        raise UsageError("--images, --init and --lr0 go with --finetune")
+    if images is not None:
+        raise UsageError("--images goes with --finetune")
     epochs = epochs or 28
     check_variant(variant)
     _check_train_appearance(appearance)
@@ -241,7 +242,7 @@ def parts(
 
     m = train(out, variant, drives, epochs, batch=batch, input_size=in_size, time_limit_min=time_limit,
               resume=resume, seed=seed, workers=workers, render_size=rsize, backbone=backbone, progress=progress,
-              log=say, ray=ray, command=command_line(), appearance=appearance)
+              log=say, ray=ray, command=command_line(), appearance=appearance, init=init, lr0=lr0 or 0.01)
     last = m["history"][-1]
     say(f"wrote {out}/masknet.onnx ({variant}, {m['params'] / 1e6:.2f} M parameters, {m['onnx_bytes'] / 1e6:.1f} MB; "
         f"rendering {m['parts']['render_s']:.0f} s + training {m['train_s'] / 60:.1f} min): validation F1 "

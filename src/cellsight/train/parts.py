@@ -126,13 +126,16 @@ def train(out_dir: str | Path, variant: str = "rgb", drives: int = DEFAULT_DRIVE
           time_limit_min: float | None = DEFAULT_TIME_LIMIT_MIN, resume: bool = False, seed: int = 0,
           workers: int = 2, model_config: MaskNetConfig | None = None, render_size: tuple[int, int] | None = None,
           backbone: str | None = None, progress: Callable | None = None, log: Callable = print,
-          ray: str | None = None, command: str | None = None, appearance: str = TRAIN_APPEARANCE) -> dict[str, Any]:
+          ray: str | None = None, command: str | None = None, appearance: str = TRAIN_APPEARANCE,
+          init: str | Path | None = None, lr0: float = 0.01) -> dict[str, Any]:
     """Simulate ``drives`` training drives under ``out_dir/data``, train MaskNet on them (validation: the last
     10 % of the drives) and write ``masknet.onnx``, ``masknet.json``, ``metrics.json`` (with a ``parts`` entry: the
     split) and a parts MODEL_CARD.md into ``out_dir``. ``model_config`` replaces the lite base (tests use a tiny
     one); its input size is replaced by ``input_size``. ``render_size`` (W, H) renders the drives at another size
     than the input (the dataset then resizes them as inference does; memory grows with its area). ``ray`` renders
-    the drives as Ray tasks (``simulate_drives``); training runs here. Returns the metrics."""
+    the drives as Ray tasks (``simulate_drives``); training runs here. ``init``: continue from these weights (a
+    ``checkpoint.pt`` or ``masknet.pt``; their configuration is used) with a fresh optimiser and peak rate ``lr0``.
+    Returns the metrics."""
     from cellsight.train.masknet import train as train_masknet
 
     view, _ = check_variant(variant)
@@ -147,9 +150,10 @@ def train(out_dir: str | Path, variant: str = "rgb", drives: int = DEFAULT_DRIVE
     t_render = time.time() - t0
     log(f"{len(frames)} {view} frames rendered or reused in {t_render:.0f} s "
         f"({t_render / max(drives, 1):.2f} s per drive)")
-    m = train_masknet(out, cfg, epochs=epochs, batch=batch, seed=seed, data_dirs=[out / "data"],
+    data = [out / "data" / f"drive_{k:05d}" for k in range(drives)]  # the first ``drives`` (more may be cached)
+    m = train_masknet(out, cfg, epochs=epochs, batch=batch, lr0=lr0, seed=seed, data_dirs=data,
                       preset=HDD_PARTS, resume=resume, time_limit_min=time_limit_min, progress=progress, log=log,
-                      command=command)
+                      command=command, init=Path(init) if init else None)
     m["parts"] = {"variant": variant, "view": view, "drives": drives, "train_seed": TRAIN_SEED,
                   "brands": list(TRAIN_BRANDS), "heldout_brands": list(HELDOUT_BRANDS),
                   "heldout_damage": HELDOUT_DAMAGE, "damaged_p": TRAIN_DAMAGED_P, "misplaced_p": TRAIN_MISPLACED_P,
