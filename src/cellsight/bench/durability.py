@@ -134,20 +134,41 @@ def _collect_progress(out: Path) -> int:
     return lines + (sum(1 for _ in frames.glob("[0-9]*")) if frames.is_dir() else 0)
 
 
+def _timeline(args: Sequence[str | Path], progress: Callable[[], int]) -> tuple[float, list[float]]:
+    """Run a command to its end, polling ``progress()``: (wall time, the time each count was first reached)."""
+    p = subprocess.Popen(_argv(args), stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    t0, seen = time.perf_counter(), []
+    while True:
+        done = p.poll() is not None
+        n = progress()
+        seen += [time.perf_counter() - t0] * max(n - len(seen), 0)
+        if done:
+            break
+        time.sleep(0.002)
+    if p.returncode != 0:
+        err = p.stderr.read().decode(errors="replace") if p.stderr else ""
+        raise InputError(f"`cellsight {' '.join(map(str, args))}` failed (exit {p.returncode}): "
+                         f"{' '.join(err.split())[-300:]}")
+    return time.perf_counter() - t0, seen
+
+
 def collect_kills(out: Path, kills: int, seed: int, steps: int, log: Callable[[str], None]) -> dict[str, Any]:
     """Each kill point: a seeded event of the run (a journal line or a frame appearing) and a seeded delay after it,
-    up to the reference run's mean time between events, so the points spread over the run whatever the load."""
+    up to the time the reference run took to its next event (or its end), so the points spread over the run
+    whatever the load."""
     state = out / "state.json"
     _run(["collect", "random-state", "--tubes", "8", "--seed", seed, "--out", state])
     args = ["collect", "rearrange", "--initial", state, "--steps", steps, "--depth-only", "--seed", seed]
-    wall = _run([*args, "--out", out / "reference"])
+    wall, times = _timeline([*args, "--out", out / "reference"], functools.partial(_collect_progress,
+                                                                                 out / "reference"))
     ref = _dataset_bytes(out / "reference")
-    n_events = _collect_progress(out / "reference")
-    gap = max(wall - _startup_s(), 0.1) / max(n_events, 1)
+    n_events = len(times)
     rng = np.random.default_rng([seed, 9])
     rows = []
     for k in range(kills):
-        event, delay = int(rng.integers(n_events)), float(rng.uniform(0, gap))
+        event = int(rng.integers(n_events))
+        nxt = times[event + 1] if event + 1 < n_events else wall
+        delay = float(rng.uniform(0, max(nxt - times[event], 0.005)))
         ds = out / f"kill_{k:02d}"
         killed = _kill_at([*args, "--out", ds], delay, functools.partial(_collect_progress, ds), event)
         frames, problems = _frames_on_disk(ds)
