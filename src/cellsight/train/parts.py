@@ -243,13 +243,13 @@ def frames_from_labels(source: str | Path, out: str | Path, images: str | Path |
     camera.json, instances.png, classes.png with our taxonomy ids), the way the training data reads simulated drives.
     Box-only instances carry no mask and are left out; photos left with no mask are skipped. Returns (frame
     folders, counts)."""
-    import cv2
     import numpy as np
 
     from cellsight.cells.disassembly.photo import check_photo, read_photo
     from cellsight.core.camera import CameraIntrinsics
     from cellsight.core.errors import InputError
-    from cellsight.core.files import write_atomic, write_image
+    from cellsight.core.files import write_image
+    from cellsight.core.frame import RGBDFrame, save_frame
     from cellsight.io.labels import read_labels
 
     out = Path(out)
@@ -278,8 +278,7 @@ def frames_from_labels(source: str | Path, out: str | Path, images: str | Path |
                                  f"{im.width}x{im.height}")
             f = float(max(im.width, im.height))  # nominal: a photo has no calibration; only the RGB is used
             K = CameraIntrinsics(im.width, im.height, f, f, (im.width - 1) / 2, (im.height - 1) / 2)
-            write_atomic(d / "camera.json", json.dumps({**K.to_dict(), "depth_scale": 0.0001}, indent=1) + "\n")
-            write_image(d / "rgb.png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+            save_frame(RGBDFrame(K, rgb, None), d)  # camera.json + rgb.png, each written atomically
             write_image(d / "instances.png", inst)
             write_image(d / "classes.png", cls)
             frames.append(d)
